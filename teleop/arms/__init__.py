@@ -1,0 +1,1 @@
+"""Arm backends (drivers) and the per-arm writer that streams set-points to them."""

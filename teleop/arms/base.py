@@ -1,0 +1,132 @@
+"""What every arm backend provides, and the records the writer passes back to the loop.
+
+A *driver* is synchronous: every method is called from the arm's own single-thread executor
+(``thread_name_prefix="arm-left"``), never from the event loop, so a driver may block. The
+writer (``teleop.arms.writer``) owns the fixed-rate servo loop and calls the driver; the
+simulated arm (``teleop.arms.simulated``) and the ur_rtde arm (``teleop.arms.ur``) are drivers.
+
+Poses are ``[x, y, z, rx, ry, rz]``: metres and a rotation vector (rad) in the arm's base frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+from teleop.frames import Pose
+
+# UR robot and safety modes (RTDE ``robot_mode`` / ``safety_mode``) that the daemon cares about.
+ROBOT_MODE_RUNNING = 7
+SAFETY_MODE_NORMAL = 1
+SAFETY_MODE_REDUCED = 2
+SAFETY_MODE_PROTECTIVE_STOP = 3
+SAFETY_MODE_RECOVERY = 4
+SAFETY_MODE_SAFEGUARD_STOP = 5
+SAFETY_MODE_SYSTEM_EMERGENCY_STOP = 6
+SAFETY_MODE_ROBOT_EMERGENCY_STOP = 7
+SAFETY_MODE_VIOLATION = 8
+SAFETY_MODE_FAULT = 9
+# Anything in this set makes the watchdog latch PROTECTIVE_STOP.
+STOPPING_SAFETY_MODES = frozenset(
+    {
+        SAFETY_MODE_PROTECTIVE_STOP,
+        SAFETY_MODE_SAFEGUARD_STOP,
+        SAFETY_MODE_SYSTEM_EMERGENCY_STOP,
+        SAFETY_MODE_ROBOT_EMERGENCY_STOP,
+        SAFETY_MODE_VIOLATION,
+        SAFETY_MODE_FAULT,
+    }
+)
+RUNTIME_STATE_STOPPED = 1
+RUNTIME_STATE_PLAYING = 2
+
+
+@dataclass(frozen=True, slots=True)
+class Telemetry:
+    """One reading of the controller's state."""
+
+    tcp_pose: Pose
+    joints: tuple[float, float, float, float, float, float]
+    robot_mode: int
+    safety_mode: int
+    runtime_state: int
+    controller_time_s: float  # the controller's own ``timestamp`` (s since its start)
+    read_ns: int  # time.monotonic_ns() when read on this machine
+
+
+@dataclass(frozen=True, slots=True)
+class Target:
+    """The newest set-point for one arm and the frame it came from."""
+
+    pose: Pose
+    frame_id: int
+    frame_received_ns: int  # receive time of the tracking frame (monotonic ns)
+
+
+@dataclass(frozen=True, slots=True)
+class SetpointSent:
+    """The first time a target went out to the controller (one per new target)."""
+
+    arm: str
+    pose: Pose
+    frame_id: int
+    frame_received_ns: int
+    sent_ns: int  # time.monotonic_ns() right after the servo call returned
+
+
+@runtime_checkable
+class ArmDriver(Protocol):
+    """A synchronous arm backend; all calls come from the arm's single executor thread."""
+
+    name: str
+
+    def connect(self) -> None:
+        """Open the links and start whatever the controller runs for servoing.
+
+        Raises ArmConnectionError, RemoteControlError or RegistersInUseError.
+        """
+
+    def servo(self, pose: Pose, dt: float) -> None:
+        """Stream one servoL set-point that governs the next ``dt`` seconds.
+
+        Raises ProtectiveStopError when the controller is stopped, ArmCommandError when the
+        call fails, ArmConnectionError when the link is gone.
+        """
+
+    def servo_stop(self) -> None:
+        """Leave servo mode and decelerate to rest (ur_rtde ``servoStop``)."""
+
+    def trigger_protective_stop(self) -> None:
+        """Ask the controller for a protective stop (ur_rtde ``triggerProtectiveStop``)."""
+
+    def kick_watchdog(self) -> None:
+        """Feed the robot-side watchdog (called every cycle, also while halted)."""
+
+    def read_telemetry(self) -> Telemetry:
+        """Read the controller state now. Raises ArmConnectionError when it is stale."""
+
+    def recover(self) -> None:
+        """After an operator reset: unlock a protective stop and restart the control script."""
+
+    def disconnect(self) -> None:
+        """Stop the control script and close every link. Idempotent; never raises."""
+
+
+@runtime_checkable
+class Gripper(Protocol):
+    """A gripper; calls may block and are made off the servo loop's thread."""
+
+    def activate(self) -> None:
+        """Bring the gripper to its active state (no-op where there is none)."""
+
+    def open(self) -> None:
+        """Open fully."""
+
+    def close(self) -> None:
+        """Close until an object or the end stop."""
+
+    def object_detected(self) -> bool:
+        """True when the last close stopped on an object."""
+
+    def disconnect(self) -> None:
+        """Close the link. Idempotent; never raises."""

@@ -1,0 +1,256 @@
+"""The per-arm writer: one single-thread executor that owns a driver and streams set-points.
+
+The event loop never calls the driver. It sets the newest target and the safety action with
+`ArmWriter.set_target` / `ArmWriter.set_action` (thread-safe, never block); the writer thread
+runs a fixed-rate loop at the controller's rate that
+
+- in ``stream`` and ``hold`` sends servoL from the newest target (``hold`` is FREEZE: the
+  service simply stops updating the target, so the held pose keeps being streamed and the
+  robot-side watchdog stays fed);
+- in ``servo_stop`` calls servoStop once and then only feeds the watchdog;
+- in ``protective_stop`` calls triggerProtectiveStop once and then only feeds the watchdog.
+
+A new target is sent at once instead of waiting for the next tick, which takes up to one
+period (2 ms at 500 Hz) off the control-loop latency; the schedule then restarts from that send.
+Period jitter is measured as the lateness of scheduled sends against their deadline.
+
+Results go back to the loop with ``call_soon_threadsafe``: the first send of every target
+(`SetpointSent`), telemetry at ``telemetry_hz``, and link changes. After a reconnect the writer
+holds still (no target) until the service gives it a new one, so a re-armed arm never moves to a
+target computed before the link dropped.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+from teleop.arms.base import ArmDriver, SetpointSent, Target, Telemetry
+from teleop.errors import ArmConnectionError, ArmError, ProtectiveStopError
+from teleop.logs import get_logger
+
+ArmAction = Literal["stream", "hold", "servo_stop", "protective_stop"]
+
+
+@dataclass
+class WriterStats:
+    """Counters kept by the writer thread (read from the loop for summaries; ints are atomic)."""
+
+    cycles: int = 0
+    servo_calls: int = 0
+    servo_failures: int = 0
+    setpoints: int = 0
+    connects: int = 0
+    link_losses: int = 0
+    lateness_ns: deque[int] = field(default_factory=lambda: deque(maxlen=20000))
+
+
+class ArmWriter:
+    """Streams one arm's set-points from its own thread. Start with `start`, end with `stop`."""
+
+    def __init__(
+        self,
+        name: str,
+        driver: ArmDriver,
+        *,
+        rate_hz: float,
+        loop: asyncio.AbstractEventLoop,
+        on_setpoint: Callable[[SetpointSent], None],
+        on_telemetry: Callable[[str, Telemetry], None],
+        on_link: Callable[[str, bool, str], None],
+        telemetry_hz: float = 125.0,
+        reconnect_initial_s: float = 0.2,
+        reconnect_max_s: float = 2.0,
+    ) -> None:
+        self.name = name
+        self.driver = driver
+        self.period_s = 1.0 / rate_hz
+        self.stats = WriterStats()
+        self._loop = loop
+        self._on_setpoint = on_setpoint
+        self._on_telemetry = on_telemetry
+        self._on_link = on_link
+        self._telemetry_every = max(1, round(rate_hz / telemetry_hz))
+        self._reconnect_initial_s = reconnect_initial_s
+        self._reconnect_max_s = reconnect_max_s
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+        self._target: Target | None = None
+        self._target_seq = 0
+        self._action: ArmAction = "hold"
+        self._executor = concurrent.futures.ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix=f"arm-{name}"
+        )
+        self._future: asyncio.Future[None] | None = None
+        self._log = get_logger("teleop.arm").bind(arm=name)
+        self.connected = False
+
+    # -- called from the event loop ------------------------------------------------------
+
+    def set_target(self, target: Target) -> None:
+        """Replace the newest target (newest wins) and wake the writer to send it now."""
+        with self._lock:
+            self._target = target
+            self._target_seq += 1
+        self._wake.set()
+
+    def set_action(self, action: ArmAction) -> None:
+        """Set what the arm does: stream / hold the target, servoStop, or protective stop."""
+        with self._lock:
+            changed = action != self._action
+            self._action = action
+        if changed:
+            self._wake.set()
+
+    def clear_target(self) -> None:
+        """Forget the target: the arm is commanded nothing until a new one is set."""
+        with self._lock:
+            self._target = None
+
+    @property
+    def action(self) -> ArmAction:
+        return self._action
+
+    def start(self) -> asyncio.Future[None]:
+        """Run the servo loop in the arm's executor; the future ends when the loop does."""
+        self._future = self._loop.run_in_executor(self._executor, self._run)
+        return self._future
+
+    async def stop(self, timeout_s: float = 1.0) -> None:
+        """Stop streaming, stop the arm, disconnect. Idempotent; waits for the thread."""
+        self._stopping.set()
+        self._wake.set()
+        if self._future is not None:
+            try:
+                await asyncio.wait_for(asyncio.shield(self._future), timeout_s)
+            except TimeoutError:
+                self._log.error("arm writer did not stop in time", timeout_s=timeout_s)
+            except Exception as exc:  # the thread's own failure is already logged
+                self._log.debug("arm writer ended with error", error=str(exc))
+        self._executor.shutdown(wait=False)
+
+    # -- the writer thread ---------------------------------------------------------------
+
+    def _post(self, callback: Callable[..., None], *args: object) -> None:
+        try:
+            self._loop.call_soon_threadsafe(callback, *args)
+        except RuntimeError:  # the loop is closed: the daemon is going away
+            pass
+
+    def _run(self) -> None:
+        delay = self._reconnect_initial_s
+        try:
+            while not self._stopping.is_set():
+                try:
+                    self.driver.connect()
+                except ArmError as exc:
+                    self._post(self._on_link, self.name, False, str(exc))
+                    self._stopping.wait(delay)
+                    delay = min(delay * 2.0, self._reconnect_max_s)
+                    continue
+                delay = self._reconnect_initial_s
+                self.connected = True
+                self.stats.connects += 1
+                with self._lock:
+                    self._target = None  # never resume toward a pre-disconnect target
+                self._post(self._on_link, self.name, True, "connected")
+                try:
+                    self._servo_loop()
+                except ArmConnectionError as exc:
+                    self.stats.link_losses += 1
+                    self._post(self._on_link, self.name, False, str(exc))
+                finally:
+                    self.connected = False
+                    if self._stopping.is_set():
+                        self._final_stop()
+                    self.driver.disconnect()
+        finally:
+            self.connected = False
+
+    def _final_stop(self) -> None:
+        """On shutdown: decelerate unless a protective stop is already wanted."""
+        try:
+            if self._action == "protective_stop":
+                self.driver.trigger_protective_stop()
+            else:
+                self.driver.servo_stop()
+        except ArmError as exc:
+            self._log.warning("stop on shutdown failed", error=str(exc))
+
+    def _servo_loop(self) -> None:
+        period_ns = int(self.period_s * 1e9)
+        dt = self.period_s
+        sent_seq = -1
+        servoing = False
+        stop_sent: ArmAction | None = None
+        deadline = time.monotonic_ns()
+        cycle = 0
+        while not self._stopping.is_set():
+            with self._lock:
+                action = self._action
+                target = self._target
+                seq = self._target_seq
+            now = time.monotonic_ns()
+            scheduled = now >= deadline
+            if scheduled:
+                self.stats.lateness_ns.append(now - deadline)
+            commanded = False
+            if action in ("stream", "hold"):
+                stop_sent = None
+                if target is not None:
+                    try:
+                        self.driver.servo(target.pose, dt)
+                    except ProtectiveStopError as exc:
+                        self.stats.servo_failures += 1
+                        self._log.warning("servo refused: protective stop", error=str(exc))
+                        with self._lock:
+                            self._target = None
+                    else:
+                        commanded = servoing = True
+                        self.stats.servo_calls += 1
+                        if seq != sent_seq:
+                            sent_seq = seq
+                            self.stats.setpoints += 1
+                            self._post(
+                                self._on_setpoint,
+                                SetpointSent(
+                                    arm=self.name,
+                                    pose=target.pose,
+                                    frame_id=target.frame_id,
+                                    frame_received_ns=target.frame_received_ns,
+                                    sent_ns=time.monotonic_ns(),
+                                ),
+                            )
+            elif action == "servo_stop" and stop_sent != action:
+                if servoing:
+                    self.driver.servo_stop()
+                    servoing = False
+                stop_sent = action
+                commanded = True
+            elif action == "protective_stop" and stop_sent != action:
+                self.driver.trigger_protective_stop()
+                servoing = False
+                stop_sent = action
+                commanded = True
+            if not commanded:
+                self.driver.kick_watchdog()
+            cycle += 1
+            self.stats.cycles = cycle
+            if cycle % self._telemetry_every == 0:
+                self._post(self._on_telemetry, self.name, self.driver.read_telemetry())
+            # Next tick one period after this send; a new target or action wakes us early.
+            deadline = (deadline if scheduled else now) + period_ns
+            if deadline < now:  # fell behind (overload): do not burst to catch up
+                deadline = now + period_ns
+            self._wake.clear()
+            with self._lock:
+                pending = self._target_seq != seq or self._action != action
+            if not pending:
+                self._wake.wait(max(0.0, (deadline - time.monotonic_ns()) / 1e9))

@@ -1,0 +1,260 @@
+"""Settings: one frozen, validated object built from ``settings.toml`` before the loop starts.
+
+Every model forbids unknown keys, so a typo is an error rather than a silently ignored value.
+`load_settings` turns pydantic's errors into a `ConfigError` whose message names the dotted key,
+the bad value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from teleop.errors import ConfigError
+
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegativeFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Vector3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+
+
+class TrackingSettings(_Model):
+    """The tracking-service client."""
+
+    url: str = "ws://127.0.0.1:6437/v6.json"
+    max_message_bytes: Annotated[int, Field(ge=1024, le=16 * 1024 * 1024)] = 65536
+    backoff_initial_s: PositiveFloat = 0.1
+    backoff_max_s: PositiveFloat = 2.0
+    backoff_factor: Annotated[float, Field(ge=1.0, le=10.0)] = 2.0
+    open_timeout_s: PositiveFloat = 2.0
+    max_position_mm: PositiveFloat = 1000.0
+
+    @model_validator(mode="after")
+    def _check(self) -> TrackingSettings:
+        if not self.url.startswith(("ws://", "wss://")):
+            raise ValueError(f"url must start with ws:// or wss://, got {self.url!r}")
+        if self.backoff_max_s < self.backoff_initial_s:
+            raise ValueError("backoff_max_s must be >= backoff_initial_s")
+        return self
+
+
+class OneEuroSettings(_Model):
+    """1-euro filter parameters (Casiez et al., CHI 2012)."""
+
+    min_cutoff_hz: PositiveFloat = 1.0
+    beta: NonNegativeFloat = 0.05
+    d_cutoff_hz: PositiveFloat = 1.0
+
+
+class WorkspaceSettings(_Model):
+    """One arm's permitted TCP region in its base frame (m): box intersected with a sphere."""
+
+    box_min: Vector3 = (-0.4, 0.1, 0.0)
+    box_max: Vector3 = (0.4, 0.7, 0.5)
+    reach_center: Vector3 = (0.0, 0.0, 0.15185)
+    reach_radius: PositiveFloat = 0.5
+
+    @model_validator(mode="after")
+    def _check(self) -> WorkspaceSettings:
+        for axis, lo, hi in zip("xyz", self.box_min, self.box_max, strict=True):
+            if lo >= hi:
+                raise ValueError(f"box_min.{axis} ({lo}) must be below box_max.{axis} ({hi})")
+        return self
+
+
+class MappingSettings(_Model):
+    """Hand to target: filter, axis permutation, mode, orientation, workspace, motion limits."""
+
+    mode: Literal["relative", "absolute"] = "relative"
+    gain: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 1.5
+    orientation: Literal["fixed", "roll_yaw", "full"] = "fixed"
+    max_orientation_rad: Annotated[float, Field(gt=0, le=math.pi, allow_inf_nan=False)] = 1.0
+    filter: Literal["none", "moving_average", "one_euro"] = "one_euro"
+    moving_average_window: Annotated[int, Field(ge=1, le=50)] = 5
+    one_euro: OneEuroSettings = OneEuroSettings()
+    max_linear_speed: Annotated[float, Field(gt=0, le=1.0, allow_inf_nan=False)] = 0.25
+    max_linear_accel: Annotated[float, Field(gt=0, le=20.0, allow_inf_nan=False)] = 2.5
+    max_angular_speed: Annotated[float, Field(gt=0, le=3.2, allow_inf_nan=False)] = 1.0
+    max_angular_accel: Annotated[float, Field(gt=0, le=40.0, allow_inf_nan=False)] = 10.0
+    calibration_dir: str = "calibration"
+    workspace_left: WorkspaceSettings = WorkspaceSettings()
+    workspace_right: WorkspaceSettings = WorkspaceSettings()
+
+
+class ArmSettings(_Model):
+    """One arm: where it is, which backend drives it, how set-points are streamed."""
+
+    host: str
+    backend: Literal["ur_rtde", "sim"] = "ur_rtde"
+    servo_rate_hz: Annotated[float, Field(ge=10, le=1000, allow_inf_nan=False)] = 500.0
+    lookahead_s: Annotated[float, Field(ge=0.03, le=0.2, allow_inf_nan=False)] = 0.05
+    servo_gain: Annotated[float, Field(ge=100, le=2000, allow_inf_nan=False)] = 600.0
+    watchdog_min_hz: Annotated[float, Field(ge=1, le=1000, allow_inf_nan=False)] = 100.0
+    telemetry_stale_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = 0.1
+    reconnect_initial_s: PositiveFloat = 0.2
+    reconnect_max_s: PositiveFloat = 2.0
+    gripper: Literal["none", "robotiq", "tool_do"] = "robotiq"
+    gripper_speed: Annotated[int, Field(ge=0, le=255)] = 255
+    gripper_force: Annotated[int, Field(ge=0, le=255)] = 100
+
+    @model_validator(mode="after")
+    def _check(self) -> ArmSettings:
+        if self.backend == "ur_rtde" and not self.host.strip():
+            raise ValueError("host must be set for the ur_rtde backend")
+        return self
+
+
+class ArmsSettings(_Model):
+    """Both arms; the left hand drives the left arm."""
+
+    left: ArmSettings = ArmSettings(host="127.0.0.1")
+    right: ArmSettings = ArmSettings(host="127.0.0.2")
+
+    @model_validator(mode="after")
+    def _check(self) -> ArmsSettings:
+        if self.left.backend == "ur_rtde" == self.right.backend and self.left.host == self.right.host:
+            raise ValueError(f"left and right arms share the host {self.left.host!r}")
+        return self
+
+
+class SafetySettings(_Model):
+    """The advisory software safety layer (the robot's rated functions stay authoritative)."""
+
+    halt_hold_s: Annotated[float, Field(ge=0.1, le=5.0, allow_inf_nan=False)] = 0.5
+    resume_hold_s: Annotated[float, Field(ge=0.1, le=5.0, allow_inf_nan=False)] = 0.4
+    occlusion_timeout_s: Annotated[float, Field(ge=0.02, le=2.0, allow_inf_nan=False)] = 0.2
+    clamp_timeout_s: Annotated[float, Field(ge=0.1, le=10.0, allow_inf_nan=False)] = 1.0
+    freeze_scope: Literal["both", "affected"] = "both"
+    min_confidence: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.5
+    still_speed_mm_s: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = 60.0
+    grab_close_at: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.8
+    grab_open_at: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.2
+
+    @model_validator(mode="after")
+    def _check(self) -> SafetySettings:
+        if self.grab_open_at >= self.grab_close_at:
+            raise ValueError("grab_open_at must be below grab_close_at (hysteresis)")
+        return self
+
+
+class RecordingSettings(_Model):
+    """Session recording (MCAP)."""
+
+    enabled: bool = True
+    directory: str = "sessions"
+
+
+class ControlSettings(_Model):
+    """The operator control channel (a Unix socket). Empty path: $XDG_RUNTIME_DIR or /tmp."""
+
+    socket: str = ""
+
+
+class LoggingSettings(_Model):
+    """Structured logs: JSON lines off a TTY, console on one."""
+
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    format: Literal["auto", "json", "console"] = "auto"
+    metrics_interval_s: Annotated[float, Field(ge=0.1, le=3600, allow_inf_nan=False)] = 5.0
+
+
+class LoopSettings(_Model):
+    """The event loop."""
+
+    uvloop: bool = True
+
+
+class Settings(_Model):
+    """Everything the daemon needs; built once, never mutated."""
+
+    tracking: TrackingSettings = TrackingSettings()
+    mapping: MappingSettings = MappingSettings()
+    arms: ArmsSettings = ArmsSettings()
+    safety: SafetySettings = SafetySettings()
+    recording: RecordingSettings = RecordingSettings()
+    control: ControlSettings = ControlSettings()
+    logging: LoggingSettings = LoggingSettings()
+    loop: LoopSettings = LoopSettings()
+
+
+def _describe(error: Any) -> str:
+    key = ".".join(str(part) for part in error["loc"]) or "(top level)"
+    message = str(error["msg"])
+    if error["type"] == "extra_forbidden":
+        return f"{key}: unknown key (not allowed here; check the spelling)"
+    value = error.get("input")
+    if error["type"] in {"missing"}:
+        return f"{key}: required key is missing"
+    shown = repr(value)
+    if len(shown) > 60:
+        shown = shown[:57] + "..."
+    return f"{key} = {shown}: {message}"
+
+
+def settings_from_dict(data: dict[str, Any], *, source: str = "settings") -> Settings:
+    """Validate a parsed TOML document. Raises ConfigError naming key, value and what is allowed."""
+    try:
+        return Settings.model_validate(data)
+    except ValidationError as exc:
+        errors = exc.errors()
+        lines = [_describe(e) for e in errors]
+        first_key = ".".join(str(p) for p in errors[0]["loc"]) if errors else None
+        raise ConfigError(f"{source}: invalid settings:\n  " + "\n  ".join(lines), key=first_key) from None
+
+
+def load_settings(path: str | Path | None) -> Settings:
+    """Read and validate a settings file; None gives the built-in defaults."""
+    if path is None:
+        return Settings()
+    file = Path(path)
+    try:
+        text = file.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{file}: settings file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{file}: cannot read settings file: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{file}: not valid TOML: {exc}") from None
+    return settings_from_dict(data, source=str(file))
+
+
+def settings_to_toml(settings: Settings) -> str:
+    """The effective settings as TOML text (for check-config and the session recording)."""
+    return _to_toml(settings.model_dump(mode="json"))
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        escaped = value.replace("\\", "\\\\").replace('"', '\\"')
+        return f'"{escaped}"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {type(value).__name__} as TOML")
+
+
+def _to_toml(data: dict[str, Any], prefix: str = "") -> str:
+    scalars = [(k, v) for k, v in data.items() if not isinstance(v, dict)]
+    tables = [(k, v) for k, v in data.items() if isinstance(v, dict)]
+    out: list[str] = []
+    if prefix and scalars:
+        out.append(f"[{prefix}]")
+    out.extend(f"{k} = {_toml_value(v)}" for k, v in scalars)
+    if scalars:
+        out.append("")
+    for key, table in tables:
+        out.append(_to_toml(table, f"{prefix}.{key}" if prefix else key))
+    return "\n".join(out)
