@@ -1,0 +1,813 @@
+"""MCAP session recording that never blocks the control path.
+
+The event loop calls :meth:`Recorder.record` with a topic, a payload and (optionally) the
+monotonic time of the event. ``record`` appends one tuple to a bounded in-memory queue and
+returns; when the queue is full the message is dropped and counted. A dedicated writer thread
+(``teleop-recorder``) serialises the payloads to JSON and writes them into an MCAP file with a
+JSON schema per channel (schema encoding ``jsonschema``, message encoding ``json``), so the file
+opens in Foxglove and in the ``mcap`` command-line tools.
+
+Crash safety: messages go into MCAP chunks of at most ``chunk_size`` bytes (uncompressed); the
+writer thread also closes the current chunk at least every ``flush_interval_s`` of wall time and
+hands every completed chunk to the operating system immediately (the file is unbuffered on the
+Python side), so after a SIGKILL the file is readable up to its last completed chunk — at most
+about half a second of data is lost. :func:`teleop.toolkit.session.load_session` reads such a
+file and flags it as truncated. A normal :meth:`Recorder.close` writes the summary section
+(schemas, channels, statistics, chunk and message indexes) and the footer.
+
+Time: every message's MCAP ``log_time`` (and ``publish_time``) is ``clock.offset_ns +
+monotonic_ns`` where the offset ``time.time_ns() - time.monotonic_ns()`` is captured once per
+session (:class:`SessionClock`). Log times are therefore real dates (Foxglove shows wall-clock
+times) yet never jump with NTP adjustments, and the payloads keep their raw monotonic ns fields.
+The offset is stored in the file's ``teleop`` metadata record (``clock_offset_ns``).
+
+Unknown topics: topics outside :data:`TOPICS` are accepted and registered on first use with a
+generic object schema (``teleop.Any``); ``record`` never raises into the control path, whatever
+the topic or payload. Payloads that cannot be serialised are counted in ``failed``; non-finite
+floats are written as ``null`` (JSON has no NaN) and counted in ``sanitized``.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import io
+import json
+import math
+import os
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import IO, Any, Final, cast
+
+from mcap.writer import CompressionType, Writer
+
+from teleop import __version__
+from teleop.arms.base import SetpointSent, Telemetry
+from teleop.errors import RecordingError
+from teleop.frames import Frame
+
+__all__ = [
+    "GENERIC_SCHEMA_NAME",
+    "METADATA_NAME",
+    "RECORDER_TOPIC",
+    "TOPICS",
+    "Recorder",
+    "RecorderStats",
+    "SessionClock",
+    "TopicSpec",
+    "hands_message",
+    "pose_in_frame",
+    "rotvec_to_quaternion",
+    "setpoint_message",
+    "telemetry_message",
+]
+
+# --------------------------------------------------------------------------------------------
+# Clock
+
+
+class SessionClock:
+    """A wall-clock-aligned monotonic clock for one session.
+
+    ``offset_ns = time.time_ns() - time.monotonic_ns()`` is captured once at construction;
+    ``to_wall_ns(t) = offset_ns + t`` maps any ``time.monotonic_ns()`` reading of this process
+    (and of any process on this machine: the monotonic clock is system-wide) to Unix-epoch ns
+    that advance exactly like the monotonic clock.
+    """
+
+    __slots__ = ("_offset_ns",)
+
+    def __init__(self, offset_ns: int | None = None) -> None:
+        if offset_ns is None:
+            # Take the tightest of a few paired readings, so the offset is good to ~1 us.
+            best: tuple[int, int] | None = None
+            for _ in range(5):
+                m0 = time.monotonic_ns()
+                w = time.time_ns()
+                m1 = time.monotonic_ns()
+                if best is None or m1 - m0 < best[0]:
+                    best = (m1 - m0, w - (m0 + m1) // 2)
+            assert best is not None
+            offset_ns = best[1]
+        self._offset_ns = int(offset_ns)
+
+    @property
+    def offset_ns(self) -> int:
+        """Unix-epoch ns minus monotonic ns, fixed for the session."""
+        return self._offset_ns
+
+    @staticmethod
+    def now_ns() -> int:
+        """The monotonic clock now (``time.monotonic_ns()``)."""
+        return time.monotonic_ns()
+
+    def to_wall_ns(self, monotonic_ns: int) -> int:
+        """Unix-epoch ns of a monotonic reading."""
+        return self._offset_ns + monotonic_ns
+
+    def to_monotonic_ns(self, wall_ns: int) -> int:
+        """The monotonic reading that corresponds to Unix-epoch ns ``wall_ns``."""
+        return wall_ns - self._offset_ns
+
+
+# --------------------------------------------------------------------------------------------
+# Schemas
+
+_NUM: Final[dict[str, Any]] = {"type": "number"}
+_INT: Final[dict[str, Any]] = {"type": "integer"}
+_BOOL: Final[dict[str, Any]] = {"type": "boolean"}
+_STR: Final[dict[str, Any]] = {"type": "string"}
+
+
+def _vec(n: int, description: str) -> dict[str, Any]:
+    return {
+        "type": "array",
+        "items": {"type": ["number", "null"]},
+        "minItems": n,
+        "maxItems": n,
+        "description": description,
+    }
+
+
+def _obj(properties: dict[str, Any], *, required: Iterable[str] | None = None) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "properties": properties,
+        "required": list(properties if required is None else required),
+    }
+
+
+def _schema(title: str, description: str, body: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": title,
+        "description": description,
+        **body,
+    }
+
+
+HANDS_SCHEMA: Final = _schema(
+    "teleop.Hands",
+    "One validated tracking frame (tracking frame, millimetres).",
+    _obj(
+        {
+            "frame_id": {**_INT, "description": "tracking-service frame id"},
+            "timestamp_us": {**_INT, "description": "device timestamp, microseconds"},
+            "received_ns": {**_INT, "description": "local time.monotonic_ns() at receipt"},
+            "hands": {
+                "type": "array",
+                "items": _obj(
+                    {
+                        "id": _INT,
+                        "type": {"enum": ["left", "right"]},
+                        "palm_position": _vec(3, "mm"),
+                        "palm_normal": _vec(3, "unit vector"),
+                        "direction": _vec(3, "unit vector"),
+                        "grab_strength": {**_NUM, "minimum": 0, "maximum": 1},
+                        "pinch_strength": {**_NUM, "minimum": 0, "maximum": 1},
+                        "confidence": {**_NUM, "minimum": 0, "maximum": 1},
+                    }
+                ),
+            },
+        }
+    ),
+)
+
+TARGET_SCHEMA: Final = _schema(
+    "teleop.Target",
+    "A mapped target for one arm (arm base frame, metres, rotation vector in radians).",
+    _obj(
+        {
+            "frame_id": _INT,
+            "frame_received_ns": {**_INT, "description": "monotonic ns the frame arrived"},
+            "mapped_ns": {**_INT, "description": "monotonic ns the target was produced"},
+            "pose": _vec(6, "[x,y,z,rx,ry,rz] after clamp and motion limits (sent to writer)"),
+            "hand_position": _vec(3, "calibrated hand mapped without clamp/limits, metres"),
+            "clamped": {**_BOOL, "description": "the workspace clamp changed the target"},
+        }
+    ),
+)
+
+SETPOINT_SCHEMA: Final = _schema(
+    "teleop.Setpoint",
+    "The first time a target went out to the controller.",
+    _obj(
+        {
+            "frame_id": _INT,
+            "frame_received_ns": _INT,
+            "sent_ns": {**_INT, "description": "monotonic ns right after the servo call"},
+            "pose": _vec(6, "[x,y,z,rx,ry,rz], metres and radians"),
+        }
+    ),
+)
+
+TELEMETRY_SCHEMA: Final = _schema(
+    "teleop.Telemetry",
+    "One reading of the controller's state.",
+    _obj(
+        {
+            "read_ns": {**_INT, "description": "monotonic ns when read"},
+            "controller_time_s": {**_NUM, "description": "controller timestamp, s"},
+            "tcp_pose": _vec(6, "actual TCP [x,y,z,rx,ry,rz]"),
+            "joints": _vec(6, "actual joint positions, rad"),
+            "robot_mode": _INT,
+            "safety_mode": _INT,
+            "runtime_state": _INT,
+        }
+    ),
+)
+
+POSE_IN_FRAME_SCHEMA: Final = _schema(
+    "foxglove.PoseInFrame",
+    "A timestamped pose in a named coordinate frame (Foxglove well-known schema).",
+    _obj(
+        {
+            "timestamp": _obj({"sec": _INT, "nsec": _INT}),
+            "frame_id": _STR,
+            "pose": _obj(
+                {
+                    "position": _obj({"x": _NUM, "y": _NUM, "z": _NUM}),
+                    "orientation": _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}),
+                }
+            ),
+        }
+    ),
+)
+
+GRIPPER_SCHEMA: Final = _schema(
+    "teleop.GripperCommand",
+    "A gripper command driven by the grab gesture.",
+    _obj(
+        {
+            "command": {"enum": ["open", "close"]},
+            "gesture_ns": {**_INT, "description": "monotonic ns the grab crossed its threshold"},
+            "sent_ns": _INT,
+            "done_ns": {"type": ["integer", "null"]},
+            "object_detected": {"type": ["boolean", "null"]},
+            "ok": _BOOL,
+        }
+    ),
+)
+
+SAFETY_SCHEMA: Final = _schema(
+    "teleop.SafetyEvent",
+    "A safety state transition.",
+    _obj(
+        {
+            "at_ns": _INT,
+            "arm": {"enum": ["left", "right", None]},
+            "from": _STR,
+            "to": _STR,
+            "cause": _STR,
+        }
+    ),
+)
+
+SETTINGS_SCHEMA: Final = _schema(
+    "teleop.Settings", "The settings file in force.", _obj({"toml": _STR})
+)
+CALIBRATION_SCHEMA: Final = _schema(
+    "teleop.Calibration",
+    "Each arm's calibration in force.",
+    _obj({"left": {"type": "object"}, "right": {"type": "object"}}, required=()),
+)
+STATS_SCHEMA: Final = _schema("teleop.Stats", "Periodic counters (free form).", {"type": "object"})
+RECORDER_STATS_SCHEMA: Final = _schema(
+    "teleop.RecorderStats",
+    "The recorder's own counters, written by its thread about once a second.",
+    _obj(
+        {
+            "at_ns": _INT,
+            "written": _INT,
+            "dropped": _INT,
+            "failed": _INT,
+            "sanitized": _INT,
+            "queued": _INT,
+            "queue_high_water": _INT,
+        }
+    ),
+)
+GENERIC_SCHEMA_NAME: Final = "teleop.Any"
+GENERIC_SCHEMA: Final = _schema(GENERIC_SCHEMA_NAME, "A topic without a registered schema.", {})
+
+
+@dataclass(frozen=True, slots=True)
+class TopicSpec:
+    """A channel: its schema name and JSON schema."""
+
+    schema_name: str
+    schema: Mapping[str, Any]
+
+
+RECORDER_TOPIC: Final = "/recorder"
+METADATA_NAME: Final = "teleop"
+
+TOPICS: Final[Mapping[str, TopicSpec]] = {
+    "/hands": TopicSpec("teleop.Hands", HANDS_SCHEMA),
+    **{
+        f"/{arm}/{kind}": TopicSpec(name, schema)
+        for arm in ("left", "right")
+        for kind, name, schema in (
+            ("target", "teleop.Target", TARGET_SCHEMA),
+            ("setpoint", "teleop.Setpoint", SETPOINT_SCHEMA),
+            ("telemetry", "teleop.Telemetry", TELEMETRY_SCHEMA),
+            ("tcp", "foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA),
+            ("gripper", "teleop.GripperCommand", GRIPPER_SCHEMA),
+        )
+    },
+    "/safety": TopicSpec("teleop.SafetyEvent", SAFETY_SCHEMA),
+    "/settings": TopicSpec("teleop.Settings", SETTINGS_SCHEMA),
+    "/calibration": TopicSpec("teleop.Calibration", CALIBRATION_SCHEMA),
+    "/stats": TopicSpec("teleop.Stats", STATS_SCHEMA),
+    RECORDER_TOPIC: TopicSpec("teleop.RecorderStats", RECORDER_STATS_SCHEMA),
+}
+
+# --------------------------------------------------------------------------------------------
+# Payload helpers (pure)
+
+
+def rotvec_to_quaternion(rx: float, ry: float, rz: float) -> tuple[float, float, float, float]:
+    """The unit quaternion ``(x, y, z, w)`` of a rotation vector (axis × angle, radians)."""
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if angle < 1e-6:
+        # sin(a/2)/a by its Taylor series, exact to double precision this close to 0.
+        k = 0.5 - angle * angle / 48.0
+    else:
+        k = math.sin(angle / 2.0) / angle
+    return (rx * k, ry * k, rz * k, math.cos(angle / 2.0))
+
+
+def pose_in_frame(pose6: Iterable[float], frame_id: str, t_ns: int) -> dict[str, Any]:
+    """A ``foxglove.PoseInFrame`` message for a UR pose.
+
+    ``pose6`` is ``[x, y, z, rx, ry, rz]`` (metres, rotation vector in radians); ``t_ns`` is
+    Unix-epoch ns (use :meth:`SessionClock.to_wall_ns` on a monotonic reading) so Foxglove
+    places the pose on its timeline; ``frame_id`` names the arm's base frame (``base_left``).
+    """
+    x, y, z, rx, ry, rz = (float(v) for v in pose6)
+    qx, qy, qz, qw = rotvec_to_quaternion(rx, ry, rz)
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    return {
+        "timestamp": {"sec": sec, "nsec": nsec},
+        "frame_id": frame_id,
+        "pose": {
+            "position": {"x": x, "y": y, "z": z},
+            "orientation": {"x": qx, "y": qy, "z": qz, "w": qw},
+        },
+    }
+
+
+def hands_message(frame: Frame) -> dict[str, Any]:
+    """The ``/hands`` payload of a validated frame."""
+    return {
+        "frame_id": frame.id,
+        "timestamp_us": frame.timestamp_us,
+        "received_ns": frame.received_ns,
+        "hands": [
+            {
+                "id": h.id,
+                "type": h.type,
+                "palm_position": list(h.palm_position),
+                "palm_normal": list(h.palm_normal),
+                "direction": list(h.direction),
+                "grab_strength": h.grab_strength,
+                "pinch_strength": h.pinch_strength,
+                "confidence": h.confidence,
+            }
+            for h in frame.hands
+        ],
+    }
+
+
+def telemetry_message(telemetry: Telemetry) -> dict[str, Any]:
+    """The ``/<arm>/telemetry`` payload of a controller reading."""
+    return {
+        "read_ns": telemetry.read_ns,
+        "controller_time_s": telemetry.controller_time_s,
+        "tcp_pose": list(telemetry.tcp_pose),
+        "joints": list(telemetry.joints),
+        "robot_mode": telemetry.robot_mode,
+        "safety_mode": telemetry.safety_mode,
+        "runtime_state": telemetry.runtime_state,
+    }
+
+
+def setpoint_message(setpoint: SetpointSent) -> dict[str, Any]:
+    """The ``/<arm>/setpoint`` payload of a set-point the writer sent."""
+    return {
+        "frame_id": setpoint.frame_id,
+        "frame_received_ns": setpoint.frame_received_ns,
+        "sent_ns": setpoint.sent_ns,
+        "pose": list(setpoint.pose),
+    }
+
+
+def _json_default(obj: Any) -> Any:
+    """Serialise numpy scalars/arrays and dataclasses; anything else is an error."""
+    tolist = getattr(obj, "tolist", None)
+    if callable(tolist):
+        return tolist()
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return dataclasses.asdict(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def _finite(obj: Any) -> Any:
+    """A copy of a JSON-like structure with non-finite floats replaced by None."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, Mapping):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    tolist = getattr(obj, "tolist", None)
+    if callable(tolist):
+        return _finite(tolist())
+    return obj
+
+
+# --------------------------------------------------------------------------------------------
+# Recorder
+
+
+@dataclass(frozen=True, slots=True)
+class RecorderStats:
+    """What a recorder did.
+
+    ``written``: messages in the file; ``dropped``: messages never written (queue full,
+    recorded after close, or abandoned when close timed out); ``failed``: payloads that could
+    not be serialised; ``bytes``: file size; ``error``: why writing stopped early, if it did.
+    """
+
+    written: int
+    dropped: int
+    bytes: int
+    path: Path
+    failed: int = 0
+    sanitized: int = 0
+    queue_high_water: int = 0
+    error: str | None = None
+
+
+class _UnbufferedFile:
+    """A file object whose every write reaches the OS at once (no Python-side buffer).
+
+    The mcap writer accumulates a whole chunk in memory and writes it in a few calls, so this
+    costs a handful of syscalls per chunk and guarantees completed chunks survive a SIGKILL.
+    It deliberately does not derive from ``io.RawIOBase``: the mcap writer would wrap it in a
+    ``BufferedWriter``.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self._raw = io.FileIO(path, "wb")
+        self.bytes_written = 0
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        while view:
+            n = self._raw.write(view)
+            if n is None:  # pragma: no cover - only for non-blocking files
+                continue
+            view = view[n:]
+            self.bytes_written += n
+        return len(data)
+
+    def tell(self) -> int:
+        return self._raw.tell()
+
+    def flush(self) -> None:
+        """Nothing is buffered here; kept for the writer's ``flush``."""
+
+    def fsync(self) -> None:
+        os.fsync(self._raw.fileno())
+
+    def close(self) -> None:
+        self._raw.close()
+
+
+_Item = tuple[str, Any, int]
+
+# Convert dataclass payloads in the writer thread, not on the event loop.
+_CONVERTERS: Final[dict[type, Callable[[Any], dict[str, Any]]]] = {
+    Frame: hands_message,
+    Telemetry: telemetry_message,
+    SetpointSent: setpoint_message,
+}
+
+
+class Recorder:
+    """Records a session into an MCAP file from a writer thread; ``record`` never blocks.
+
+    Lifecycle: ``Recorder(path)`` → :meth:`start` (opens the file; raises RecordingError) →
+    :meth:`record` any number of times from any thread → :meth:`close` (idempotent, never
+    raises; returns :class:`RecorderStats`). Messages recorded before ``start`` are queued and
+    written once it runs. ``close`` blocks for up to ``timeout_s``: from the event loop call it
+    through ``await asyncio.to_thread(recorder.close)`` at shutdown.
+
+    ``record(topic, message, log_time_ns)``: ``message`` is a JSON-able mapping (ownership
+    passes to the recorder: do not mutate it afterwards), or a :class:`~teleop.frames.Frame`,
+    :class:`~teleop.arms.base.Telemetry` or :class:`~teleop.arms.base.SetpointSent`, which the
+    writer thread converts (:func:`hands_message`, :func:`telemetry_message`,
+    :func:`setpoint_message`). A ``Telemetry`` recorded on ``/<arm>/telemetry`` also yields
+    the matching ``/<arm>/tcp`` ``foxglove.PoseInFrame`` (frame ``base_<arm>``) — record
+    ``/<arm>/tcp`` yourself only when you pass telemetry as a dict. ``log_time_ns`` is the
+    event's ``time.monotonic_ns()`` (default: now).
+
+    The writer thread works in slices of at most ``slice_s`` and sleeps ``yield_s`` between
+    them, so it holds the GIL only briefly and cannot delay the event loop by more than about
+    one slice.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        *,
+        queue_size: int = 65536,
+        chunk_size: int = 256 * 1024,
+        metadata: dict[str, str] | None = None,
+        clock: SessionClock | None = None,
+        flush_interval_s: float = 0.5,
+        stats_interval_s: float = 1.0,
+        fsync: bool = True,
+        compression: bool = True,
+        slice_s: float = 0.0002,
+        yield_s: float = 0.0002,
+    ) -> None:
+        if queue_size < 1:
+            raise ValueError(f"queue_size must be >= 1, got {queue_size}")
+        if chunk_size < 1024:
+            raise ValueError(f"chunk_size must be >= 1024 bytes, got {chunk_size}")
+        if flush_interval_s <= 0:
+            raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s}")
+        self.path = Path(path)
+        self.clock = clock if clock is not None else SessionClock()
+        self._queue_size = queue_size
+        self._chunk_size = chunk_size
+        self._metadata = dict(metadata or {})
+        self._flush_interval_s = flush_interval_s
+        self._stats_interval_s = stats_interval_s
+        self._fsync = fsync
+        self._compression = compression
+        self._slice_s = slice_s
+        self._yield_s = yield_s
+
+        self._queue: collections.deque[_Item] = collections.deque()
+        self._closed = False  # no more record() accepted
+        self._dropped = 0  # incremented by producers only
+        self._abandoned = 0  # incremented by the writer thread only
+        self._written = 0
+        self._failed = 0
+        self._sanitized = 0
+        self._high_water = 0
+        self._error: str | None = None
+
+        self._stop = threading.Event()
+        self._abort = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._file: _UnbufferedFile | None = None
+        self._writer: Writer | None = None
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._sequence: dict[int, int] = {}
+        self._final: RecorderStats | None = None
+        self._close_lock = threading.Lock()
+
+    # -- control path ------------------------------------------------------------------------
+
+    def record(self, topic: str, message: Any, log_time_ns: int | None = None) -> None:
+        """Queue one message; O(1), never blocks, never raises. Drops (and counts) when full."""
+        try:
+            if log_time_ns is None:
+                log_time_ns = time.monotonic_ns()
+            queue = self._queue
+            if self._closed or len(queue) >= self._queue_size:
+                self._dropped += 1
+                return
+            queue.append((topic, message, log_time_ns))
+        except Exception:  # pragma: no cover - defensive: the control path must not see it
+            self._dropped += 1
+
+    @property
+    def dropped(self) -> int:
+        """Messages dropped so far (queue full, after close, or abandoned)."""
+        return self._dropped + self._abandoned
+
+    def stats(self) -> RecorderStats:
+        """The counters now (cheap; safe from any thread)."""
+        return RecorderStats(
+            written=self._written,
+            dropped=self.dropped,
+            bytes=self._file.bytes_written if self._file is not None else 0,
+            path=self.path,
+            failed=self._failed,
+            sanitized=self._sanitized,
+            queue_high_water=self._high_water,
+            error=self._error,
+        )
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Open the file, write the header and metadata, start the writer thread.
+
+        Raises RecordingError when the file cannot be created or the recorder was started.
+        """
+        if self._thread is not None or self._final is not None:
+            raise RecordingError(f"recorder for {self.path} was already started")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = _UnbufferedFile(self.path)
+        except OSError as exc:
+            raise RecordingError(f"cannot create recording {self.path}: {exc}") from exc
+        compression = CompressionType.NONE
+        if self._compression:
+            compression = CompressionType.ZSTD
+        stream = cast(IO[bytes], self._file)
+        try:
+            writer = Writer(stream, chunk_size=self._chunk_size, compression=compression)
+        except Exception:  # zstandard missing: fall back to uncompressed chunks
+            writer = Writer(stream, chunk_size=self._chunk_size, compression=CompressionType.NONE)
+        self._writer = writer
+        now_mono = time.monotonic_ns()
+        meta = {
+            "clock_offset_ns": str(self.clock.offset_ns),
+            "started_monotonic_ns": str(now_mono),
+            "started_wall": datetime.fromtimestamp(
+                self.clock.to_wall_ns(now_mono) / 1e9, tz=UTC
+            ).isoformat(),
+            "teleop_version": __version__,
+            **self._metadata,
+        }
+        try:
+            writer.start(profile="", library=f"teleop/{__version__}")
+            writer.add_metadata(METADATA_NAME, meta)
+        except OSError as exc:
+            self._file.close()
+            raise RecordingError(f"cannot write recording {self.path}: {exc}") from exc
+        self._thread = threading.Thread(target=self._run, name="teleop-recorder", daemon=True)
+        self._thread.start()
+
+    def close(self, timeout_s: float = 2.0) -> RecorderStats:
+        """Stop accepting messages, write what is queued, finalise the file. Idempotent.
+
+        Waits up to ``timeout_s`` for the queue to drain; whatever is still queued after that
+        is abandoned (counted in ``dropped``) and the file is finalised anyway. Never raises:
+        problems are reported in ``RecorderStats.error``.
+        """
+        with self._close_lock:
+            if self._final is not None:
+                return self._final
+            self._closed = True
+            thread = self._thread
+            if thread is None:
+                # Never started: nothing on disk; whatever was queued is dropped.
+                self._abandoned += len(self._queue)
+                self._queue.clear()
+                self._final = self.stats()
+                return self._final
+            self._stop.set()
+            thread.join(max(0.0, timeout_s))
+            if thread.is_alive():
+                self._abort.set()
+                thread.join(2.0)
+                if self._error is None:
+                    self._error = f"writer did not drain its queue within {timeout_s} s"
+            if thread.is_alive():
+                self._error = "writer thread is stuck; the file has no summary"
+            self._final = self.stats()
+            return self._final
+
+    # -- writer thread -----------------------------------------------------------------------
+
+    def _run(self) -> None:
+        writer = self._writer
+        assert writer is not None and self._file is not None
+        queue = self._queue
+        pending = False  # messages since the last flush
+        last_flush = time.monotonic()
+        last_stats = last_flush
+        try:
+            while True:
+                slice_end = time.monotonic() + self._slice_s
+                while queue and not self._abort.is_set():
+                    n = len(queue)
+                    if n > self._high_water:
+                        self._high_water = n
+                    self._write_item(writer, queue.popleft())
+                    pending = True
+                    if time.monotonic() >= slice_end:
+                        break
+                now = time.monotonic()
+                if self._stats_interval_s > 0 and now - last_stats >= self._stats_interval_s:
+                    last_stats = now
+                    self._write_recorder_stats(writer)
+                    pending = True
+                if pending and now - last_flush >= self._flush_interval_s:
+                    writer.flush()  # type: ignore[no-untyped-call]
+                    if self._fsync:
+                        self._file.fsync()
+                    pending = False
+                    last_flush = now
+                if self._abort.is_set():
+                    self._abandoned += len(queue)
+                    queue.clear()
+                    break
+                if queue:
+                    if not self._stop.is_set():
+                        time.sleep(self._yield_s)  # let the event loop take the GIL
+                    continue
+                if self._stop.is_set():
+                    break
+                self._stop.wait(0.02)
+            self._write_recorder_stats(writer)
+            writer.finish()  # type: ignore[no-untyped-call]
+            if self._fsync:
+                self._file.fsync()
+        except Exception as exc:  # disk full, I/O error: stop writing, say so
+            self._error = f"{type(exc).__name__}: {exc}"
+            self._closed = True
+        finally:
+            try:
+                self._file.close()
+            except OSError:  # pragma: no cover
+                pass
+            # Whatever producers still queued will never be written.
+            self._abandoned += len(queue)
+            queue.clear()
+
+    def _channel(self, writer: Writer, topic: str) -> int:
+        channel_id = self._channels.get(topic)
+        if channel_id is not None:
+            return channel_id
+        spec = TOPICS.get(topic) or TopicSpec(GENERIC_SCHEMA_NAME, GENERIC_SCHEMA)
+        schema_id = self._schemas.get(spec.schema_name)
+        if schema_id is None:
+            data = json.dumps(spec.schema, separators=(",", ":")).encode()
+            schema_id = writer.register_schema(spec.schema_name, "jsonschema", data)
+            self._schemas[spec.schema_name] = schema_id
+        channel_id = writer.register_channel(topic, "json", schema_id)
+        self._channels[topic] = channel_id
+        self._sequence[channel_id] = 0
+        return channel_id
+
+    def _encode(self, message: Any) -> bytes | None:
+        try:
+            text = json.dumps(
+                message, separators=(",", ":"), allow_nan=False, default=_json_default
+            )
+        except ValueError:
+            try:
+                text = json.dumps(_finite(message), separators=(",", ":"), default=_json_default)
+            except (TypeError, ValueError):
+                self._failed += 1
+                return None
+            self._sanitized += 1
+        except TypeError:
+            self._failed += 1
+            return None
+        return text.encode()
+
+    def _add(self, writer: Writer, topic: str, payload: Any, log_time_ns: int) -> None:
+        data = self._encode(payload)
+        if data is None:
+            return
+        channel_id = self._channel(writer, topic)
+        sequence = self._sequence[channel_id]
+        self._sequence[channel_id] = sequence + 1
+        t = self.clock.to_wall_ns(log_time_ns)
+        writer.add_message(
+            channel_id, log_time=t, data=data, publish_time=t, sequence=sequence & 0xFFFFFFFF
+        )
+        self._written += 1
+
+    def _write_item(self, writer: Writer, item: _Item) -> None:
+        topic, message, log_time_ns = item
+        if not isinstance(topic, str):
+            self._failed += 1
+            return
+        converter = _CONVERTERS.get(type(message))
+        if converter is None:
+            self._add(writer, topic, message, log_time_ns)
+            return
+        self._add(writer, topic, converter(message), log_time_ns)
+        if isinstance(message, Telemetry) and topic.endswith("/telemetry"):
+            arm = topic[1 : -len("/telemetry")]
+            tcp = pose_in_frame(message.tcp_pose, f"base_{arm}", self.clock.to_wall_ns(log_time_ns))
+            self._add(writer, f"/{arm}/tcp", tcp, log_time_ns)
+
+    def _write_recorder_stats(self, writer: Writer) -> None:
+        now = time.monotonic_ns()
+        payload = {
+            "at_ns": now,
+            "written": self._written,
+            "dropped": self.dropped,
+            "failed": self._failed,
+            "sanitized": self._sanitized,
+            "queued": len(self._queue),
+            "queue_high_water": self._high_water,
+        }
+        self._add(writer, RECORDER_TOPIC, payload, now)

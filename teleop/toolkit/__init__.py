@@ -1,0 +1,1 @@
+"""Session analysis: read a recording, compute the metrics, report them (``teleop analyze``)."""

@@ -1,0 +1,349 @@
+"""The MCAP session recorder: round trip, non-blocking drops, crash safety, Foxglove poses."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from mcap.reader import make_reader
+
+from teleop.arms.base import SetpointSent, Telemetry
+from teleop.errors import RecordingError
+from teleop.frames import Frame, Hand
+from teleop.recorder import (
+    GENERIC_SCHEMA_NAME,
+    RECORDER_TOPIC,
+    TOPICS,
+    Recorder,
+    SessionClock,
+    pose_in_frame,
+    rotvec_to_quaternion,
+)
+from teleop.toolkit.session import iter_messages, load_session
+
+
+def _payload(topic: str, i: int) -> dict[str, Any]:
+    """A distinct, schema-shaped payload for message ``i`` of ``topic``."""
+    t = 1_000_000_000 + i * 1_000_000
+    if topic == "/hands":
+        return {
+            "frame_id": i,
+            "timestamp_us": i * 8333,
+            "received_ns": t,
+            "hands": [
+                {
+                    "id": 7,
+                    "type": "left",
+                    "palm_position": [i * 0.5, 200.0, -10.25],
+                    "palm_normal": [0.0, -1.0, 0.0],
+                    "direction": [0.0, 0.0, -1.0],
+                    "grab_strength": (i % 10) / 10,
+                    "pinch_strength": 0.0,
+                    "confidence": 1.0,
+                }
+            ],
+        }
+    kind = topic.rsplit("/", 1)[-1]
+    if kind == "target":
+        return {
+            "frame_id": i,
+            "frame_received_ns": t,
+            "mapped_ns": t + 50_000,
+            "pose": [0.1 + i * 1e-4, 0.3, 0.2, 0.0, 3.14, 0.0],
+            "hand_position": [0.1 + i * 1e-4, 0.3, 0.2],
+            "clamped": i % 7 == 0,
+        }
+    if kind == "setpoint":
+        return {
+            "frame_id": i,
+            "frame_received_ns": t,
+            "sent_ns": t + 300_000,
+            "pose": [0.1, 0.3, 0.2 + i * 1e-4, 0.0, 3.14, 0.0],
+        }
+    if kind == "telemetry":
+        return {
+            "read_ns": t,
+            "controller_time_s": i * 0.008,
+            "tcp_pose": [0.1, 0.3, 0.2, 0.0, 3.14, i * 1e-3],
+            "joints": [0.0, -1.57, 1.57, -1.57, -1.57, i * 1e-3],
+            "robot_mode": 7,
+            "safety_mode": 1,
+            "runtime_state": 2,
+        }
+    if kind == "tcp":
+        return pose_in_frame([0.1, 0.3, 0.2, 0.0, 3.14, 0.0], "base_left", t)
+    if kind == "gripper":
+        return {
+            "command": "close" if i % 2 else "open",
+            "gesture_ns": t,
+            "sent_ns": t + 1000,
+            "done_ns": None if i % 3 == 0 else t + 400_000_000,
+            "object_detected": None if i % 3 == 0 else bool(i % 2),
+            "ok": True,
+        }
+    if topic == "/safety":
+        return {"at_ns": t, "arm": None, "from": "RUN", "to": "FREEZE", "cause": f"gap {i}"}
+    if topic == "/settings":
+        return {"toml": f"[mapping]\ngain = 1.5\n# {i}\n"}
+    if topic == "/calibration":
+        return {"left": {"scale": 1.0, "i": i}, "right": {"scale": 1.0}}
+    return {"counter": i, "nested": {"a": [1, 2, i]}}
+
+
+def test_round_trip_every_topic(tmp_path: Path) -> None:
+    """N messages recorded on every topic read back as exactly N per topic, payloads equal."""
+    path = tmp_path / "s.mcap"
+    topics = [t for t in TOPICS if t != RECORDER_TOPIC] + ["/custom/thing"]
+    n = 40
+    rec = Recorder(path, metadata={"operator": "test"})
+    rec.start()
+    for i in range(n):
+        for topic in topics:
+            rec.record(topic, _payload(topic, i), log_time_ns=10_000_000_000 + i * 1000)
+    stats = rec.close()
+    assert stats.error is None and stats.dropped == 0 and stats.failed == 0
+    got: dict[str, list[Any]] = {}
+    for topic, _log_time, payload in iter_messages(path):
+        got.setdefault(topic, []).append(payload)
+    for topic in topics:
+        assert got[topic] == [_payload(topic, i) for i in range(n)], topic
+    assert stats.written == sum(len(v) for v in got.values())
+    assert stats.bytes == path.stat().st_size
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    schema_of = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert schema_of["/left/tcp"] == "foxglove.PoseInFrame"
+    assert schema_of["/custom/thing"] == GENERIC_SCHEMA_NAME
+    assert all(s.encoding == "jsonschema" for s in summary.schemas.values())
+    assert all(c.message_encoding == "json" for c in summary.channels.values())
+    session = load_session(path)
+    assert session.complete and not session.truncated
+    assert session.metadata["teleop"]["operator"] == "test"
+    assert len(session.frames) == n and len(session.arms["right"].telemetry) == n
+
+
+def test_log_time_is_wall_aligned_monotonic(tmp_path: Path) -> None:
+    """log_time = session offset + the event's monotonic ns, so it reads as today's date."""
+    path = tmp_path / "t.mcap"
+    clock = SessionClock()
+    rec = Recorder(path, clock=clock)
+    rec.start()
+    t0 = time.monotonic_ns()
+    for i in range(5):
+        rec.record("/stats", {"i": i}, log_time_ns=t0 + i * 1_000_000)
+    time.sleep(0.01)
+    rec.record("/stats", {"i": 5})  # stamped now
+    rec.close()
+    times = [lt for topic, lt, _ in iter_messages(path) if topic == "/stats"]
+    assert times[:5] == [clock.to_wall_ns(t0 + i * 1_000_000) for i in range(5)]
+    assert abs(times[0] - time.time_ns()) < 5_000_000_000
+    assert times == sorted(times)
+    assert load_session(path).clock_offset_ns == clock.offset_ns
+
+
+def test_dataclass_payloads_and_derived_tcp(tmp_path: Path) -> None:
+    """Frame, Telemetry and SetpointSent are converted in the thread; telemetry adds /tcp."""
+    path = tmp_path / "d.mcap"
+    rec = Recorder(path)
+    rec.start()
+    hand = Hand(3, "right", (10.0, 200.0, 5.0), (0.0, -1.0, 0.0), (0.0, 0.0, -1.0), 0.9, 0.8)
+    rec.record("/hands", Frame(11, 123, 456, (hand,)))
+    tel = Telemetry((0.1, 0.2, 0.3, 0.0, 0.0, math.pi / 2), (0.0,) * 6, 7, 1, 2, 1.5, 789)
+    rec.record("/right/telemetry", tel, log_time_ns=789)
+    rec.record("/right/setpoint", SetpointSent("right", (0.1,) * 6, 11, 456, 999))
+    rec.close()
+    s = load_session(path)
+    assert s.counts["/right/tcp"] == 1
+    assert s.hands["right"].position.tolist() == [[10.0, 200.0, 5.0]]
+    assert s.arms["right"].telemetry.read_ns.tolist() == [789]
+    assert s.arms["right"].setpoints.sent_ns.tolist() == [999]
+    tcp = [p for topic, _, p in iter_messages(path) if topic == "/right/tcp"][0]
+    q = tcp["pose"]["orientation"]
+    assert q["z"] == pytest.approx(math.sin(math.pi / 4)) and q["w"] == pytest.approx(
+        math.cos(math.pi / 4)
+    )
+    assert tcp["frame_id"] == "base_right"
+
+
+def test_record_never_blocks_and_counts_drops(tmp_path: Path) -> None:
+    """With a tiny queue, record() returns at once, drops the overflow and counts it."""
+    rec = Recorder(tmp_path / "q.mcap", queue_size=4)
+    worst = 0.0
+    for i in range(1000):
+        t = time.perf_counter()
+        rec.record("/stats", {"i": i})
+        worst = max(worst, time.perf_counter() - t)
+    assert rec.dropped == 996
+    assert worst < 0.005  # honest margin on a loaded 2-core machine; typical cost ~0.3 us
+    rec.start()
+    stats = rec.close()
+    assert stats.dropped == 996
+    got = [p["i"] for topic, _, p in iter_messages(tmp_path / "q.mcap") if topic == "/stats"]
+    assert got == [0, 1, 2, 3]
+
+
+def test_bad_payloads_are_counted_not_raised(tmp_path: Path) -> None:
+    """Unserialisable payloads count as failed; NaN becomes null; later messages still land."""
+    path = tmp_path / "b.mcap"
+    rec = Recorder(path)
+    rec.start()
+    rec.record("/stats", {"x": object()})
+    rec.record("/stats", {"x": float("nan"), "y": [1.0, float("inf")], "z": np.float64(2.5)})
+    rec.record(123, {"x": 1})  # type: ignore[arg-type]
+    rec.record("/stats", {"x": 3})
+    stats = rec.close()
+    assert stats.failed == 2 and stats.sanitized == 1
+    got = [p for topic, _, p in iter_messages(path) if topic == "/stats"]
+    assert got == [{"x": None, "y": [1.0, None], "z": 2.5}, {"x": 3}]
+
+
+def test_close_is_idempotent_and_later_records_drop(tmp_path: Path) -> None:
+    """A second close returns the same stats; record() after close is dropped, not raised."""
+    rec = Recorder(tmp_path / "c.mcap")
+    rec.start()
+    rec.record("/stats", {"a": 1})
+    first = rec.close()
+    rec.record("/stats", {"a": 2})
+    assert rec.close() is first
+    assert rec.dropped == 1
+    with pytest.raises(RecordingError, match="already started"):
+        rec.start()
+
+
+def test_start_reports_unwritable_path(tmp_path: Path) -> None:
+    """A path that cannot be created raises RecordingError naming it."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(RecordingError, match="cannot create recording"):
+        Recorder(blocker / "s.mcap").start()
+
+
+_CHILD = textwrap.dedent(
+    """
+    import os, signal, sys, time
+    from pathlib import Path
+    from teleop.recorder import Recorder
+
+    mode, path = sys.argv[1], Path(sys.argv[2])
+    rec = Recorder(path)
+    if mode == "term":
+        def stop(signum, frame):
+            stats = rec.close()
+            print("closed", stats.written, stats.dropped, flush=True)
+            raise SystemExit(0)
+        signal.signal(signal.SIGTERM, stop)
+    rec.start()
+    print("ready", flush=True)
+    start = time.monotonic()
+    i = 0
+    while True:
+        rec.record("/hands", {"frame_id": i, "timestamp_us": i * 2000,
+                              "received_ns": time.monotonic_ns(), "hands": []})
+        i += 1
+        if mode == "kill" and time.monotonic() - start > 1.2:
+            os.kill(os.getpid(), signal.SIGKILL)
+        time.sleep(0.002)
+    """
+)
+
+
+def _spawn(mode: str, path: Path) -> subprocess.Popen[str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, mode, str(path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None
+    assert proc.stdout.readline().strip() == "ready"
+    return proc
+
+
+def test_sigkilled_writer_leaves_readable_prefix(tmp_path: Path) -> None:
+    """A recorder killed by SIGKILL leaves a file readable up to its last chunk, flagged."""
+    path = tmp_path / "killed.mcap"
+    proc = _spawn("kill", path)
+    _, err = proc.communicate(timeout=15)
+    assert proc.returncode == -signal.SIGKILL, err
+    session = load_session(path)
+    assert session.truncated and not session.complete
+    assert any("footer" in note for note in session.notes)
+    ids = session.frames.frame_id.tolist()
+    # ~1.2 s at ~400 Hz with a forced chunk every 0.5 s: at least the first flushed chunk.
+    assert len(ids) >= 50
+    assert ids == list(range(len(ids)))  # an unbroken prefix
+
+
+def test_sigterm_handler_closes_a_complete_file(tmp_path: Path) -> None:
+    """A SIGTERM handler that closes the recorder leaves a complete file with its summary."""
+    path = tmp_path / "term.mcap"
+    proc = _spawn("term", path)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=15)
+    assert proc.returncode == 0, err
+    written = int(out.split()[1])
+    session = load_session(path)
+    assert session.complete and not session.truncated
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == written
+    assert session.counts["/hands"] == len(session.frames) >= 10
+
+
+def _rotate_rodrigues(r: np.ndarray, v: np.ndarray) -> np.ndarray:
+    angle = float(np.linalg.norm(r))
+    if angle == 0:
+        return v
+    k = r / angle
+    out: np.ndarray = (
+        v * math.cos(angle)
+        + np.cross(k, v) * math.sin(angle)
+        + k * float(np.dot(k, v)) * (1 - math.cos(angle))
+    )
+    return out
+
+
+def _rotate_quaternion(q: tuple[float, float, float, float], v: np.ndarray) -> np.ndarray:
+    x, y, z, w = q
+    u = np.array([x, y, z])
+    out: np.ndarray = 2.0 * np.dot(u, v) * u + (w * w - np.dot(u, u)) * v + 2.0 * w * np.cross(u, v)
+    return out
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.lists(st.floats(-math.pi, math.pi, allow_nan=False), min_size=3, max_size=3),
+    st.lists(st.floats(-1, 1, allow_nan=False), min_size=3, max_size=3),
+)
+def test_quaternion_matches_rotation_vector(rv: list[float], v: list[float]) -> None:
+    """The PoseInFrame quaternion is unit length and rotates vectors like the rotation vector."""
+    q = rotvec_to_quaternion(*rv)
+    assert math.isclose(math.fsum(c * c for c in q), 1.0, abs_tol=1e-12)
+    r, vec = np.array(rv), np.array(v)
+    np.testing.assert_allclose(_rotate_quaternion(q, vec), _rotate_rodrigues(r, vec), atol=1e-9)
+    msg = pose_in_frame([1.0, 2.0, 3.0, *rv], "base_left", 1_700_000_000_123_456_789)
+    assert msg["timestamp"] == {"sec": 1_700_000_000, "nsec": 123_456_789}
+    assert json.loads(json.dumps(msg)) == msg
+    o = msg["pose"]["orientation"]
+    assert (o["x"], o["y"], o["z"], o["w"]) == q
+
+
+def test_tiny_rotation_quaternion_is_accurate() -> None:
+    """Rotation vectors near zero give the first-order quaternion without dividing by zero."""
+    q = rotvec_to_quaternion(1e-9, 0.0, 0.0)
+    assert q == pytest.approx((5e-10, 0.0, 0.0, 1.0), abs=1e-18)
+    assert rotvec_to_quaternion(0.0, 0.0, 0.0) == (0.0, 0.0, 0.0, 1.0)
