@@ -1,0 +1,880 @@
+"""Tracking service client: parse and validate Leap v6 messages, stream frames, reconnect.
+
+Layers, from pure to I/O:
+
+* :func:`parse_message` (pure) turns one WebSocket message into a :class:`Header`, a
+  :class:`DeviceEvent` or a :class:`teleop.frames.Frame`, or raises
+  :class:`teleop.errors.FrameError` with a short machine ``reason``:
+
+  ``oversized``     message longer than ``FrameLimits.max_message_bytes``
+  ``json``          not JSON (includes the bridge's ``"hands": undefined``, invalid UTF-8)
+  ``nonfinite``     ``NaN``/``Infinity`` literals anywhere in the message, or a number that
+                    overflows to infinity (``1e999``) in a field that is read
+  ``type``          a field of the wrong JSON type (booleans are never numbers)
+  ``missing``       a required field is absent
+  ``range``         a number outside its plausible range (position, unit-vector norm,
+                    strengths, negative ids/timestamps, ints too large)
+  ``hand_type``     a hand type other than ``"left"``/``"right"``
+  ``duplicate_id``  two hands with the same id in one frame
+  ``hands``         more hands than ``FrameLimits.max_hands``
+  ``version``       a header whose version is not 1..7
+  ``event``         a malformed event
+
+  Two hands of the same *type* in one frame are not an error: the one with the lower
+  confidence is dropped and counted as ``duplicate_type`` in the optional ``dropped``
+  counter (the frame keeps at most one hand per type, as :class:`~teleop.frames.Frame`
+  promises).
+
+* :class:`FrameValidator` (pure, stateful) checks a frame against the previous ones:
+  timestamps must strictly increase (``timestamp``) and ids strictly increase (``id``); after
+  ``FrameLimits.resync_frames`` consecutive rejected frames that are consistent among
+  themselves it accepts the new sequence (a service clock reset without a reconnect), counted
+  as ``resync``. A palm that jumps absurdly (more than ``max_jump_mm`` *and* faster than
+  ``max_jump_mm / jump_window_s``) relative to the last accepted position of the same hand id
+  is dropped from the frame (counted as ``jump``); the other hand is kept. Since the
+  reference stays at the last accepted position, a real relocation is accepted as soon as the
+  implied speed falls below the limit (at most ~0.1 s for a 600 mm relocation), and a
+  one-frame glitch costs one frame.
+
+* :class:`HandAssigner` (pure, stateful) assigns hands to arms by type, with hysteresis
+  against left/right type swaps, and flags a hand that is new to its arm (re-anchor).
+
+* :class:`TrackingClient` (asyncio) connects with websockets, reads the header, sends the
+  client messages as compact JSON, parses and validates every message, calls ``on_frame``
+  only with valid frames, and reconnects with a jittered, capped exponential backoff.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import random
+import re
+import time
+from collections.abc import Callable, Iterator, Mapping, MutableMapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import structlog
+from websockets.asyncio.client import ClientConnection, connect
+from websockets.exceptions import ConnectionClosed, WebSocketException
+from websockets.frames import CloseCode
+from websockets.uri import parse_uri
+
+from teleop.errors import FrameError
+from teleop.frames import ArmName, Frame, Hand, HandType, Vec3
+
+__all__ = [
+    "DEFAULT_CLIENT_MESSAGES",
+    "DEFAULT_URL",
+    "MAX_VERSION",
+    "MIN_VERSION",
+    "AssignedHand",
+    "DeviceEvent",
+    "FrameLimits",
+    "FrameValidator",
+    "HandAssigner",
+    "Header",
+    "RateLimiter",
+    "TrackingClient",
+    "TrackingStats",
+    "backoff_delays",
+    "encode_client_message",
+    "parse_message",
+]
+
+_log = structlog.get_logger("teleop.tracking")
+
+DEFAULT_URL: Final = "ws://127.0.0.1:6437/v6.json"
+MIN_VERSION: Final = 1
+MAX_VERSION: Final = 7
+_INT_MAX: Final = 2**63 - 1
+_BRIDGE_RECEIVE_BUFFER: Final = 32
+
+DEFAULT_CLIENT_MESSAGES: Final[tuple[Mapping[str, object], ...]] = (
+    {"background": True},
+    {"focused": True},
+    {"enableGestures": False},
+)
+
+
+# --------------------------------------------------------------------------- messages
+
+
+@dataclass(frozen=True, slots=True)
+class Header:
+    """The first server message: protocol version (1..7) and, on the legacy service, its
+    version string (``None`` on the bridge)."""
+
+    version: int
+    service_version: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceEvent:
+    """A device event. ``kind`` is the event type (``deviceEvent``, ``deviceConnect``, or an
+    unknown type, whose state fields are then ``None``). ``device_id`` is always a string
+    (the bridge's numeric ids are converted)."""
+
+    kind: str
+    attached: bool | None
+    streaming: bool | None = None
+    device_id: str | None = None
+    device_type: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class FrameLimits:
+    """Plausibility limits for tracking messages (mm, s).
+
+    ``unit_norm_min``/``unit_norm_max`` bound the norm of ``palmNormal`` and ``direction``;
+    ``max_jump_mm``/``jump_window_s`` define an absurd palm jump (see :class:`FrameValidator`);
+    ``resync_frames`` is how many consistent backward frames make the validator accept a new
+    sequence. Confidence, grab and pinch strengths must lie in [0, 1].
+    """
+
+    max_abs_position_mm: float = 1000.0
+    unit_norm_min: float = 0.8
+    unit_norm_max: float = 1.2
+    max_hands: int = 8
+    max_message_bytes: int = 65536
+    max_jump_mm: float = 300.0
+    jump_window_s: float = 0.05
+    resync_frames: int = 12
+
+    def __post_init__(self) -> None:
+        if not (self.max_abs_position_mm > 0 and math.isfinite(self.max_abs_position_mm)):
+            raise ValueError("max_abs_position_mm must be a positive finite number")
+        if not 0 < self.unit_norm_min <= 1 <= self.unit_norm_max:
+            raise ValueError("unit norm bounds must satisfy 0 < min <= 1 <= max")
+        if self.max_hands < 1 or self.max_message_bytes < 64:
+            raise ValueError("max_hands must be >= 1 and max_message_bytes >= 64")
+        if not (self.max_jump_mm > 0 and self.jump_window_s > 0):
+            raise ValueError("max_jump_mm and jump_window_s must be positive")
+        if self.resync_frames < 1:
+            raise ValueError("resync_frames must be >= 1")
+
+    @property
+    def max_jump_speed_mm_s(self) -> float:
+        """The palm speed above which a jump larger than ``max_jump_mm`` is absurd (mm/s)."""
+        return self.max_jump_mm / self.jump_window_s
+
+
+class _NonFiniteLiteral(Exception):
+    """Raised from json's ``parse_constant`` hook on NaN / Infinity / -Infinity."""
+
+
+def _reject_constant(token: str) -> Any:
+    raise _NonFiniteLiteral(token)
+
+
+def _bump(counter: MutableMapping[str, int] | None, key: str) -> None:
+    if counter is not None:
+        counter[key] = counter.get(key, 0) + 1
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _int_field(obj: Mapping[str, Any], key: str, where: str) -> int:
+    """A required non-negative JSON integer (not a bool, not a float)."""
+    if key not in obj:
+        raise FrameError("missing", f"{where}{key}")
+    value = obj[key]
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise FrameError("type", f"{where}{key} must be an integer, got {type(value).__name__}")
+    if not 0 <= value <= _INT_MAX:
+        raise FrameError("range", f"{where}{key}={value} outside [0, 2^63)")
+    return value
+
+
+def _float(value: object, name: str) -> float:
+    """A finite JSON number as float; bools are refused."""
+    if not _is_number(value):
+        raise FrameError("type", f"{name} must be a number, got {type(value).__name__}")
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except OverflowError:
+        raise FrameError("range", f"{name} is too large") from None
+    if not math.isfinite(number):
+        raise FrameError("nonfinite", f"{name} is not finite")
+    return number
+
+
+def _vec3(value: object, name: str) -> Vec3:
+    if not isinstance(value, list) or len(value) != 3:
+        raise FrameError("type", f"{name} must be a list of 3 numbers")
+    return (
+        _float(value[0], f"{name}[0]"),
+        _float(value[1], f"{name}[1]"),
+        _float(value[2], f"{name}[2]"),
+    )
+
+
+def _required(hand: Mapping[str, Any], key: str, where: str) -> Any:
+    if key not in hand:
+        raise FrameError("missing", f"{where}.{key}")
+    return hand[key]
+
+
+def _unit(value: object, name: str, limits: FrameLimits) -> Vec3:
+    vec = _vec3(value, name)
+    norm = math.sqrt(vec[0] * vec[0] + vec[1] * vec[1] + vec[2] * vec[2])
+    if not limits.unit_norm_min <= norm <= limits.unit_norm_max:
+        raise FrameError(
+            "range",
+            f"{name} norm {norm:.3g} outside [{limits.unit_norm_min}, {limits.unit_norm_max}]",
+        )
+    return vec
+
+
+def _unit_interval(value: object, name: str) -> float:
+    number = _float(value, name)
+    if not 0.0 <= number <= 1.0:
+        raise FrameError("range", f"{name}={number:.6g} outside [0, 1]")
+    return number
+
+
+def _parse_hand(raw: object, index: int, limits: FrameLimits) -> Hand:
+    where = f"hands[{index}]"
+    if not isinstance(raw, dict):
+        raise FrameError("type", f"{where} must be an object")
+    hand_id = _int_field(raw, "id", f"{where}.")
+    hand_type = _required(raw, "type", where)
+    if not isinstance(hand_type, str):
+        raise FrameError("type", f"{where}.type must be a string")
+    if hand_type != "left" and hand_type != "right":
+        raise FrameError("hand_type", f"{where}.type={hand_type[:20]!r} (left/right only)")
+    position = _vec3(_required(raw, "palmPosition", where), f"{where}.palmPosition")
+    bound = limits.max_abs_position_mm
+    for axis, coordinate in zip("xyz", position, strict=True):
+        if abs(coordinate) > bound:
+            raise FrameError(
+                "range", f"{where}.palmPosition.{axis}={coordinate:.6g} outside +/-{bound:g} mm"
+            )
+    normal = _unit(_required(raw, "palmNormal", where), f"{where}.palmNormal", limits)
+    direction = _unit(_required(raw, "direction", where), f"{where}.direction", limits)
+    grab = _unit_interval(_required(raw, "grabStrength", where), f"{where}.grabStrength")
+    confidence = _unit_interval(_required(raw, "confidence", where), f"{where}.confidence")
+    pinch = 0.0
+    if raw.get("pinchStrength") is not None:
+        pinch = _unit_interval(raw["pinchStrength"], f"{where}.pinchStrength")
+    velocity: Vec3 | None = None
+    if raw.get("palmVelocity") is not None:
+        velocity = _vec3(raw["palmVelocity"], f"{where}.palmVelocity")
+    kind: HandType = "left" if hand_type == "left" else "right"
+    return Hand(
+        id=hand_id,
+        type=kind,
+        palm_position=position,
+        palm_normal=normal,
+        direction=direction,
+        grab_strength=grab,
+        confidence=confidence,
+        pinch_strength=pinch,
+        palm_velocity=velocity,
+    )
+
+
+def _parse_header(obj: Mapping[str, Any]) -> Header:
+    version = obj["version"]
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise FrameError("version", f"header version must be an integer, got {version!r:.20}")
+    if not MIN_VERSION <= version <= MAX_VERSION:
+        raise FrameError("version", f"unsupported protocol version {version} (accept 1..7)")
+    service = obj.get("serviceVersion")
+    return Header(version=version, service_version=service if isinstance(service, str) else None)
+
+
+def _parse_event(obj: Mapping[str, Any]) -> DeviceEvent:
+    event = obj["event"]
+    if not isinstance(event, dict) or not isinstance(event.get("type"), str):
+        raise FrameError("event", "event must be an object with a string type")
+    kind: str = event["type"]
+    state = event.get("state")
+    if kind == "deviceConnect":
+        if not isinstance(state, bool):
+            raise FrameError("event", "deviceConnect state must be a boolean")
+        return DeviceEvent(kind=kind, attached=state)
+    if kind == "deviceEvent":
+        if not isinstance(state, dict):
+            raise FrameError("event", "deviceEvent state must be an object")
+        attached = state.get("attached")
+        streaming = state.get("streaming")
+        if not isinstance(attached, bool) or (
+            streaming is not None and not isinstance(streaming, bool)
+        ):
+            raise FrameError("event", "deviceEvent attached/streaming must be booleans")
+        raw_id = state.get("id")
+        if isinstance(raw_id, bool) or (raw_id is not None and not isinstance(raw_id, str | int)):
+            raise FrameError("event", "deviceEvent id must be a string or an integer")
+        device_type = state.get("type")
+        return DeviceEvent(
+            kind=kind,
+            attached=attached,
+            streaming=streaming,
+            device_id=None if raw_id is None else str(raw_id),
+            device_type=device_type if isinstance(device_type, str) else None,
+        )
+    return DeviceEvent(kind=kind[:40], attached=None)
+
+
+def parse_message(
+    text: str | bytes,
+    received_ns: int,
+    limits: FrameLimits,
+    dropped: MutableMapping[str, int] | None = None,
+) -> Header | DeviceEvent | Frame:
+    """Parse one server message; raise :class:`FrameError` when it is unusable.
+
+    ``received_ns`` is the local ``time.monotonic_ns()`` at arrival and is stored in the
+    frame. Size is counted in bytes for ``bytes`` and in characters for ``str``. ``dropped``,
+    when given, counts hands removed from an otherwise valid frame (``duplicate_type``).
+    Pure: no clock, no I/O.
+    """
+    if len(text) > limits.max_message_bytes:
+        raise FrameError("oversized", f"{len(text)} > {limits.max_message_bytes} bytes")
+    try:
+        obj = json.loads(text, parse_constant=_reject_constant)
+    except _NonFiniteLiteral as exc:
+        raise FrameError("nonfinite", f"literal {exc.args[0]} in message") from None
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise FrameError("json", str(exc)[:80]) from None
+    if not isinstance(obj, dict):
+        raise FrameError("type", f"message must be a JSON object, got {type(obj).__name__}")
+    if "version" in obj:
+        return _parse_header(obj)
+    if "event" in obj:
+        return _parse_event(obj)
+
+    frame_id = _int_field(obj, "id", "")
+    timestamp = _int_field(obj, "timestamp", "")
+    if "hands" not in obj:
+        raise FrameError("missing", "hands")
+    raw_hands = obj["hands"]
+    if not isinstance(raw_hands, list):
+        raise FrameError("type", "hands must be a list")
+    if len(raw_hands) > limits.max_hands:
+        raise FrameError("hands", f"{len(raw_hands)} hands > {limits.max_hands}")
+    hands = [_parse_hand(raw, i, limits) for i, raw in enumerate(raw_hands)]
+    if len(hands) > 1:
+        ids = [hand.id for hand in hands]
+        if len(set(ids)) != len(ids):
+            raise FrameError("duplicate_id", f"hand ids {ids}")
+        best: dict[str, Hand] = {}
+        for hand in hands:
+            kept = best.get(hand.type)
+            if kept is None or hand.confidence > kept.confidence:
+                best[hand.type] = hand
+        if len(best) != len(hands):
+            for _ in range(len(hands) - len(best)):
+                _bump(dropped, "duplicate_type")
+            hands = [hand for hand in hands if best[hand.type] is hand]
+    return Frame(id=frame_id, timestamp_us=timestamp, received_ns=received_ns, hands=tuple(hands))
+
+
+# --------------------------------------------------------------------------- validator
+
+
+class FrameValidator:
+    """Sequence checks over consecutive frames (pure; time comes from the frames).
+
+    ``check`` raises ``FrameError("timestamp")`` when the timestamp does not strictly increase
+    and ``FrameError("id")`` when the id does not strictly increase; it drops hands whose palm
+    jumps absurdly (counted in ``dropped`` as ``jump``). Call :meth:`reset` on every new
+    connection, since a restarted service starts new ids and a new clock.
+    """
+
+    def __init__(
+        self, limits: FrameLimits, dropped: MutableMapping[str, int] | None = None
+    ) -> None:
+        self.limits = limits
+        self.dropped: MutableMapping[str, int] = {} if dropped is None else dropped
+        self._last_id: int | None = None
+        self._last_ts: int | None = None
+        self._palms: dict[int, tuple[int, Vec3]] = {}
+        self._backward_run = 0
+        self._backward_last: tuple[int, int] | None = None
+
+    def reset(self) -> None:
+        """Forget the sequence (new connection or service restart)."""
+        self._last_id = None
+        self._last_ts = None
+        self._palms.clear()
+        self._backward_run = 0
+        self._backward_last = None
+
+    def check(self, frame: Frame) -> Frame:
+        """Return the frame (possibly without jumping hands) or raise :class:`FrameError`."""
+        if self._last_ts is not None and self._last_id is not None:
+            reason = ""
+            if frame.timestamp_us <= self._last_ts:
+                reason = "timestamp"
+            elif frame.id <= self._last_id:
+                reason = "id"
+            if reason:
+                if not self._backward_sequence_complete(frame):
+                    last = self._last_ts if reason == "timestamp" else self._last_id
+                    value = frame.timestamp_us if reason == "timestamp" else frame.id
+                    raise FrameError(reason, f"{value} after {last}")
+                _bump(self.dropped, "resync")
+                self.reset()
+        self._backward_run = 0
+        self._backward_last = None
+        frame = self._drop_jumps(frame)
+        self._last_id = frame.id
+        self._last_ts = frame.timestamp_us
+        return frame
+
+    def _backward_sequence_complete(self, frame: Frame) -> bool:
+        """Track consecutive rejected frames; True once enough of them form a new sequence."""
+        previous = self._backward_last
+        if previous is not None and frame.id > previous[0] and frame.timestamp_us > previous[1]:
+            self._backward_run += 1
+        else:
+            self._backward_run = 1
+        self._backward_last = (frame.id, frame.timestamp_us)
+        return self._backward_run >= self.limits.resync_frames
+
+    def _drop_jumps(self, frame: Frame) -> Frame:
+        limits = self.limits
+        kept: list[Hand] = []
+        seen: dict[int, tuple[int, Vec3]] = {}
+        for hand in frame.hands:
+            ref = self._palms.get(hand.id)
+            if ref is not None:
+                dt_s = (frame.timestamp_us - ref[0]) * 1e-6
+                dist = math.dist(hand.palm_position, ref[1])
+                if dist > limits.max_jump_mm and dist > limits.max_jump_speed_mm_s * dt_s:
+                    _bump(self.dropped, "jump")
+                    seen[hand.id] = ref
+                    continue
+            seen[hand.id] = (frame.timestamp_us, hand.palm_position)
+            kept.append(hand)
+        self._palms = seen
+        if len(kept) == len(frame.hands):
+            return frame
+        return Frame(
+            id=frame.id,
+            timestamp_us=frame.timestamp_us,
+            received_ns=frame.received_ns,
+            hands=tuple(kept),
+        )
+
+
+# --------------------------------------------------------------------------- assignment
+
+
+@dataclass(frozen=True, slots=True)
+class AssignedHand:
+    """A hand assigned to an arm. ``new_id``: this arm had another hand (or none) before,
+    so the mapping must re-anchor. ``held``: kept on this arm against its reported type
+    (type-swap hysteresis)."""
+
+    hand: Hand
+    new_id: bool
+    held: bool = False
+
+
+@dataclass(slots=True)
+class _Seen:
+    arm: ArmName
+    last_seen: float
+    mismatch_since: float | None = None
+
+
+class HandAssigner:
+    """Assign hands to arms by type (left hand -> left arm), with hysteresis on type swaps.
+
+    A hand id already on an arm that starts reporting the other type stays on its arm until
+    the mismatch has lasted ``swap_hold_s``, unless another hand in the same frame, itself
+    not held, claims that arm by its type. Ids not seen for ``forget_after_s`` are forgotten.
+    Pure: ``now`` (seconds, any monotonic origin) is an argument.
+    """
+
+    def __init__(self, swap_hold_s: float = 0.2, forget_after_s: float = 2.0) -> None:
+        if swap_hold_s < 0 or forget_after_s <= 0:
+            raise ValueError("swap_hold_s must be >= 0 and forget_after_s > 0")
+        self.swap_hold_s = swap_hold_s
+        self.forget_after_s = forget_after_s
+        self._ids: dict[int, _Seen] = {}
+        self._arm_hand: dict[ArmName, int] = {}
+
+    def reset(self) -> None:
+        """Forget all hands (new connection): the next hand on each arm is ``new_id``."""
+        self._ids.clear()
+        self._arm_hand.clear()
+
+    def assign(self, frame: Frame, now: float) -> dict[ArmName, AssignedHand]:
+        """Map the frame's hands onto arms; arms without a hand are absent from the result."""
+        proposed: list[tuple[Hand, ArmName, bool]] = []
+        for hand in frame.hands:
+            seen = self._ids.get(hand.id)
+            arm: ArmName = hand.type
+            held = False
+            if seen is not None and seen.arm != hand.type:
+                since = seen.mismatch_since if seen.mismatch_since is not None else now
+                if now - since < self.swap_hold_s:
+                    arm, held = seen.arm, True
+            proposed.append((hand, arm, held))
+        claims: dict[ArmName, list[int]] = {}
+        for index, (_, arm, _) in enumerate(proposed):
+            claims.setdefault(arm, []).append(index)
+        for indices in claims.values():
+            if len(indices) > 1:
+                for index in indices:
+                    hand, _, held = proposed[index]
+                    if held:  # a non-held hand claims this arm by type: yield to it
+                        proposed[index] = (hand, hand.type, False)
+        result: dict[ArmName, AssignedHand] = {}
+        for hand, arm, held in proposed:
+            if arm in result:  # cannot happen with one hand per type; keep the first
+                continue
+            result[arm] = AssignedHand(hand, self._arm_hand.get(arm) != hand.id, held)
+        self._update(frame, result, now)
+        return result
+
+    def _update(self, frame: Frame, result: Mapping[ArmName, AssignedHand], now: float) -> None:
+        for arm, assigned in result.items():
+            hand = assigned.hand
+            seen = self._ids.get(hand.id)
+            mismatch = hand.type != arm
+            if seen is None:
+                self._ids[hand.id] = _Seen(arm, now, now if mismatch else None)
+            else:
+                seen.arm = arm
+                seen.last_seen = now
+                if not mismatch:
+                    seen.mismatch_since = None
+                elif seen.mismatch_since is None:
+                    seen.mismatch_since = now
+            self._arm_hand[arm] = hand.id
+        cutoff = now - self.forget_after_s
+        stale = [hid for hid, seen in self._ids.items() if seen.last_seen < cutoff]
+        for hid in stale:
+            del self._ids[hid]
+
+
+# --------------------------------------------------------------------------- client
+
+
+def backoff_delays(
+    initial: float, factor: float, cap: float, rng: random.Random, jitter: float = 0.2
+) -> Iterator[float]:
+    """Reconnect delays (s): ``initial * factor**k`` capped at ``cap``, each reduced by a
+    random fraction in ``[0, jitter)`` so that clients do not reconnect in lockstep. Endless."""
+    if not (initial > 0 and factor >= 1 and cap >= initial and 0 <= jitter < 1):
+        raise ValueError("need initial > 0, factor >= 1, cap >= initial, 0 <= jitter < 1")
+    base = initial
+    while True:
+        yield base * (1.0 - jitter * rng.random())
+        base = min(cap, base * factor)
+
+
+def encode_client_message(message: Mapping[str, object]) -> str:
+    """The compact JSON the bridge compares byte for byte, e.g. ``{"focused":true}``."""
+    return json.dumps(message, separators=(",", ":"))
+
+
+class RateLimiter:
+    """At most one log line per key per ``interval_s``; counts what it suppressed (pure)."""
+
+    def __init__(self, interval_s: float = 1.0) -> None:
+        self.interval_s = interval_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def allow(self, key: str, now: float) -> int | None:
+        """``None`` to suppress; else the number suppressed since the last allowed line."""
+        last = self._last.get(key)
+        if last is not None and now - last < self.interval_s:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return None
+        self._last[key] = now
+        return self._suppressed.pop(key, 0)
+
+
+@dataclass
+class TrackingStats:
+    """Counters of a :class:`TrackingClient` (read them any time from the event loop).
+
+    ``frames``: frames delivered to ``on_frame``; ``invalid``: messages dropped, by
+    :class:`FrameError` reason (plus ``no_header`` for a first message that is not a header
+    and ``oversized`` for messages websockets refused as too big); ``dropped_hands``: hands
+    removed from delivered frames (``duplicate_type``, ``jump``) and validator resyncs
+    (``resync``); ``reconnects``: successful connections after the first.
+    """
+
+    messages: int = 0
+    frames: int = 0
+    events: int = 0
+    invalid: dict[str, int] = field(default_factory=dict)
+    dropped_hands: dict[str, int] = field(default_factory=dict)
+    connects: int = 0
+    reconnects: int = 0
+    connect_failures: int = 0
+    oversized: int = 0
+    version_fallbacks: int = 0
+    header_version: int | None = None
+    service_version: str | None = None
+    requested_version: int | None = None
+    last_event: DeviceEvent | None = None
+    linked: bool = False
+
+    @property
+    def invalid_total(self) -> int:
+        """All dropped messages."""
+        return sum(self.invalid.values())
+
+
+class _CallbackFailed(Exception):
+    """Carries an exception raised by on_frame/on_link out of the network error handling."""
+
+    def __init__(self, exc: BaseException) -> None:
+        super().__init__(repr(exc))
+        self.exc = exc
+
+
+@dataclass(frozen=True, slots=True)
+class _Outcome:
+    linked: bool
+    reason: str
+    version_refused: bool = False
+
+
+_VERSION_PATH = re.compile(r"^/v(\d+)\.json$")
+
+
+class TrackingClient:
+    """WebSocket client of the tracking service.
+
+    ``run`` connects to ``url``, expects a header as the first message (within
+    ``open_timeout_s``), sends ``client_messages`` as compact JSON text (the bridge compares
+    them byte for byte and has a 32-byte receive buffer), then parses and validates every
+    message. Messages over ``max_message_bytes`` make websockets close the link with 1009;
+    they are counted as ``oversized`` and the client reconnects.
+
+    Version fallback (as leapjs does): when the server closes with 1001 before sending a
+    header, the next attempt asks for the next lower version (after ``fallback_delay_s``),
+    wrapping back to the requested version below v1; a working lower version is kept for
+    later reconnects.
+
+    Link changes are reported once per transition: ``on_link(True, reason)`` after the
+    header, ``on_link(False, reason)`` when a linked connection ends (also on cancellation).
+    """
+
+    def __init__(
+        self,
+        url: str = DEFAULT_URL,
+        *,
+        limits: FrameLimits | None = None,
+        max_message_bytes: int = 65536,
+        backoff_initial_s: float = 0.1,
+        backoff_max_s: float = 2.0,
+        backoff_factor: float = 2.0,
+        backoff_jitter: float = 0.2,
+        open_timeout_s: float = 2.0,
+        ping_interval_s: float | None = 5.0,
+        ping_timeout_s: float | None = 5.0,
+        client_messages: Sequence[Mapping[str, object]] = DEFAULT_CLIENT_MESSAGES,
+        version_fallback: bool = True,
+        fallback_delay_s: float = 0.5,
+        rng: random.Random | None = None,
+    ) -> None:
+        parsed = parse_uri(url)  # raises InvalidURI on a bad URL
+        self.url = url
+        self.limits = limits if limits is not None else FrameLimits()
+        if max_message_bytes < 64:
+            raise ValueError("max_message_bytes must be >= 64")
+        self.max_message_bytes = max_message_bytes
+        self._rng = rng if rng is not None else random.Random()
+        backoff_delays(backoff_initial_s, backoff_factor, backoff_max_s, self._rng, backoff_jitter)
+        self._backoff = (backoff_initial_s, backoff_factor, backoff_max_s, backoff_jitter)
+        self.open_timeout_s = open_timeout_s
+        self.ping_interval_s = ping_interval_s
+        self.ping_timeout_s = ping_timeout_s
+        self.fallback_delay_s = fallback_delay_s
+        self.client_messages = tuple(encode_client_message(m) for m in client_messages)
+        for message in self.client_messages:
+            if len(message.encode()) > _BRIDGE_RECEIVE_BUFFER:
+                raise ValueError(f"client message {message} exceeds the bridge's 32-byte buffer")
+        match = _VERSION_PATH.match(parsed.path)
+        self._requested_version = int(match.group(1)) if match else None
+        self._url_prefix = url[: url.rfind(parsed.path)] if match else url
+        self.version_fallback = version_fallback and match is not None
+        self.stats = TrackingStats(requested_version=self._requested_version)
+        self._validator = FrameValidator(self.limits, self.stats.dropped_hands)
+        self._logs = RateLimiter(1.0)
+
+    def _url_for(self, version: int | None) -> str:
+        if version is None or self._requested_version is None:
+            return self.url
+        return f"{self._url_prefix}/v{version}.json"
+
+    def _delays(self) -> Iterator[float]:
+        initial, factor, cap, jitter = self._backoff
+        return backoff_delays(initial, factor, cap, self._rng, jitter)
+
+    async def run(
+        self, on_frame: Callable[[Frame], None], on_link: Callable[[bool, str], None]
+    ) -> None:
+        """Stream frames until cancelled.
+
+        Network and protocol problems never end it: they are counted, logged (rate-limited)
+        and followed by a reconnect. It ends only by cancellation (``CancelledError``), or by an
+        exception raised from ``on_frame``/``on_link``, which propagates unchanged.
+        ``on_frame`` is called only with frames that passed :func:`parse_message` and the
+        :class:`FrameValidator`; ``frame.received_ns`` is ``time.monotonic_ns()`` taken as soon
+        as ``recv`` returned the message.
+        """
+        delays = self._delays()
+        version = self._requested_version
+        try:
+            while True:
+                outcome = await self._session(self._url_for(version), on_frame, on_link)
+                if outcome.linked:
+                    delays = self._delays()
+                if outcome.version_refused and self.version_fallback and version is not None:
+                    self.stats.version_fallbacks += 1
+                    version = version - 1 if version > MIN_VERSION else self._requested_version
+                    delay = self.fallback_delay_s
+                else:
+                    delay = next(delays)
+                self._warn("link", "tracking.reconnecting", reason=outcome.reason, delay_s=delay)
+                await asyncio.sleep(delay)
+        except _CallbackFailed as failed:
+            raise failed.exc from None
+
+    async def _session(
+        self,
+        url: str,
+        on_frame: Callable[[Frame], None],
+        on_link: Callable[[bool, str], None],
+    ) -> _Outcome:
+        stats = self.stats
+        linked = False
+        reason = "closed"
+        refused = False
+        try:
+            async with connect(
+                url,
+                open_timeout=self.open_timeout_s,
+                ping_interval=self.ping_interval_s,
+                ping_timeout=self.ping_timeout_s,
+                close_timeout=1.0,
+                max_size=self.max_message_bytes,
+                compression=None,
+                proxy=None,
+            ) as ws:
+                header = await self._read_header(ws)
+                if header is None:
+                    return _Outcome(False, "no header")
+                for message in self.client_messages:
+                    await ws.send(message)
+                stats.connects += 1
+                if stats.connects > 1:
+                    stats.reconnects += 1
+                stats.linked = linked = True
+                _log.info(
+                    "tracking.connected",
+                    url=url,
+                    version=header.version,
+                    service_version=header.service_version,
+                )
+                self._call(on_link, True, f"connected to {url} (v{header.version})")
+                validator = self._validator
+                while True:
+                    raw = await ws.recv()
+                    self._handle(raw, time.monotonic_ns(), validator, on_frame)
+        except ConnectionClosed as exc:
+            sent, rcvd = exc.sent, exc.rcvd
+            if sent is not None and sent.code == CloseCode.MESSAGE_TOO_BIG:
+                stats.oversized += 1
+                self._count_invalid("oversized", f"message over {self.max_message_bytes} bytes")
+                reason = "oversized message"
+            elif rcvd is not None:
+                reason = f"closed by server ({rcvd.code} {rcvd.reason[:40]})".strip()
+                refused = not linked and rcvd.code == CloseCode.GOING_AWAY
+            else:
+                reason = "connection lost"
+        except (OSError, TimeoutError, WebSocketException) as exc:
+            reason = f"{type(exc).__name__}: {exc}"[:120]
+        except asyncio.CancelledError:
+            if linked:
+                stats.linked = False
+                self._call(on_link, False, "cancelled")
+            raise
+        if linked:
+            stats.linked = False
+            self._call(on_link, False, reason)
+        else:
+            stats.connect_failures += 1
+        return _Outcome(linked, reason, refused)
+
+    async def _read_header(self, ws: ClientConnection) -> Header | None:
+        raw = await asyncio.wait_for(ws.recv(), timeout=self.open_timeout_s)
+        try:
+            message = parse_message(raw, time.monotonic_ns(), self.limits)
+        except FrameError as exc:
+            self._count_invalid(exc.reason, f"first message: {exc.detail}")
+            await ws.close(CloseCode.PROTOCOL_ERROR, "bad header")
+            return None
+        if not isinstance(message, Header):
+            self._count_invalid("no_header", "first message is not a header")
+            await ws.close(CloseCode.PROTOCOL_ERROR, "expected a header")
+            return None
+        self.stats.header_version = message.version
+        self.stats.service_version = message.service_version
+        self._validator.reset()
+        return message
+
+    def _handle(
+        self,
+        raw: str | bytes,
+        received_ns: int,
+        validator: FrameValidator,
+        on_frame: Callable[[Frame], None],
+    ) -> None:
+        stats = self.stats
+        stats.messages += 1
+        try:
+            message = parse_message(raw, received_ns, self.limits, stats.dropped_hands)
+            if isinstance(message, Frame):
+                message = validator.check(message)
+        except FrameError as exc:
+            self._count_invalid(exc.reason, exc.detail)
+            return
+        if isinstance(message, Frame):
+            stats.frames += 1
+            self._call(on_frame, message)
+        elif isinstance(message, DeviceEvent):
+            stats.events += 1
+            stats.last_event = message
+            _log.info(
+                "tracking.device_event",
+                kind=message.kind,
+                attached=message.attached,
+                streaming=message.streaming,
+                device=message.device_id,
+            )
+        else:
+            stats.header_version = message.version
+
+    @staticmethod
+    def _call(callback: Callable[..., None], *args: object) -> None:
+        try:
+            callback(*args)
+        except Exception as exc:
+            raise _CallbackFailed(exc) from exc
+
+    def _count_invalid(self, reason: str, detail: str) -> None:
+        invalid = self.stats.invalid
+        invalid[reason] = invalid.get(reason, 0) + 1
+        self._warn(reason, "tracking.invalid_message", reason=reason, detail=detail[:120])
+
+    def _warn(self, key: str, event: str, **fields: object) -> None:
+        suppressed = self._logs.allow(key, time.monotonic())
+        if suppressed is not None:
+            _log.warning(event, suppressed=suppressed, **fields)
