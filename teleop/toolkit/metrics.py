@@ -1,0 +1,528 @@
+"""Pure statistics and signal metrics for session analysis (numpy only, no I/O, no clock).
+
+Conventions: times are float seconds on one monotonic time base (the toolkit passes
+``(monotonic_ns - t0_ns) / 1e9``); positions are ``(N, 3)`` arrays in the unit the caller
+states (millimetres for everything the toolkit feeds in). Every function documents its
+definition precisely because the numbers it returns are the project's published figures.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+FloatArray = NDArray[np.float64]
+
+__all__ = [
+    "Stats",
+    "describe",
+    "estimate_gain",
+    "grab_transitions",
+    "interval_stats",
+    "match_onsets",
+    "motion_onsets",
+    "paired_differences",
+    "rate_hz",
+    "resample",
+    "sequence_gaps",
+    "settled_windows",
+    "speed_on_grid",
+    "speed_at",
+    "student_t_cdf",
+    "student_t_quantile",
+    "xcorr_lag",
+]
+
+# --------------------------------------------------------------------------------------------
+# Descriptive statistics
+
+
+def _betacf(a: float, b: float, x: float) -> float:
+    """Continued fraction of the regularised incomplete beta function (modified Lentz)."""
+    tiny = 1e-300
+    qab, qap, qam = a + b, a + 1.0, a - 1.0
+    c = 1.0
+    d = 1.0 - qab * x / qap
+    d = tiny if abs(d) < tiny else d
+    d = 1.0 / d
+    h = d
+    for m in range(1, 400):
+        m2 = 2 * m
+        aa = m * (b - m) * x / ((qam + m2) * (a + m2))
+        d = 1.0 + aa * d
+        d = tiny if abs(d) < tiny else d
+        c = 1.0 + aa / c
+        c = tiny if abs(c) < tiny else c
+        d = 1.0 / d
+        h *= d * c
+        aa = -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))
+        d = 1.0 + aa * d
+        d = tiny if abs(d) < tiny else d
+        c = 1.0 + aa / c
+        c = tiny if abs(c) < tiny else c
+        d = 1.0 / d
+        delta = d * c
+        h *= delta
+        if abs(delta - 1.0) < 1e-15:
+            break
+    return h
+
+
+def _betainc(a: float, b: float, x: float) -> float:
+    """Regularised incomplete beta function I_x(a, b) for 0 <= x <= 1."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    log_front = (
+        math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
+    )
+    front = math.exp(log_front)
+    if x < (a + 1.0) / (a + b + 2.0):
+        return front * _betacf(a, b, x) / a
+    return 1.0 - front * _betacf(b, a, 1.0 - x) / b
+
+
+def student_t_cdf(t: float, df: float) -> float:
+    """P(T <= t) for Student's t with ``df`` degrees of freedom."""
+    if df <= 0:
+        raise ValueError(f"degrees of freedom must be > 0, got {df}")
+    tail = 0.5 * _betainc(df / 2.0, 0.5, df / (df + t * t))
+    return 1.0 - tail if t >= 0 else tail
+
+
+def student_t_quantile(p: float, df: float) -> float:
+    """The ``p`` quantile of Student's t with ``df`` degrees of freedom (bisection, 1e-12)."""
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"p must be in (0, 1), got {p}")
+    if p < 0.5:
+        return -student_t_quantile(1.0 - p, df)
+    lo, hi = 0.0, 1.0
+    while student_t_cdf(hi, df) < p:
+        hi *= 2.0
+        if hi > 1e12:
+            return math.inf
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if student_t_cdf(mid, df) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-12 * max(1.0, hi):
+            break
+    return 0.5 * (lo + hi)
+
+
+@dataclass(frozen=True, slots=True)
+class Stats:
+    """Summary of a sample. Fields are None when the sample is too small for them.
+
+    ``sd`` is the sample standard deviation (ddof = 1); percentiles use linear interpolation
+    between order statistics; ``ci95`` is the 95 % confidence interval of the mean from
+    Student's t with n − 1 degrees of freedom (mean ± t₀.₉₇₅ · sd / √n).
+    """
+
+    n: int
+    mean: float | None = None
+    sd: float | None = None
+    p50: float | None = None
+    p95: float | None = None
+    p99: float | None = None
+    min: float | None = None
+    max: float | None = None
+    ci95_low: float | None = None
+    ci95_high: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-able dict."""
+        return asdict(self)
+
+
+def describe(values: ArrayLike) -> Stats:
+    """Stats of the finite values in ``values`` (NaN and inf are ignored)."""
+    x = np.asarray(values, dtype=np.float64).ravel()
+    x = x[np.isfinite(x)]
+    n = int(x.size)
+    if n == 0:
+        return Stats(n=0)
+    mean = float(np.mean(x))
+    p50, p95, p99 = (float(v) for v in np.percentile(x, [50.0, 95.0, 99.0]))
+    sd: float | None = None
+    lo: float | None = None
+    hi: float | None = None
+    if n >= 2:
+        sd = float(np.std(x, ddof=1))
+        half = student_t_quantile(0.975, n - 1) * sd / math.sqrt(n)
+        lo, hi = mean - half, mean + half
+    return Stats(
+        n=n,
+        mean=mean,
+        sd=sd,
+        p50=p50,
+        p95=p95,
+        p99=p99,
+        min=float(np.min(x)),
+        max=float(np.max(x)),
+        ci95_low=lo,
+        ci95_high=hi,
+    )
+
+
+def interval_stats(t: ArrayLike, scale: float = 1000.0) -> Stats:
+    """Stats of the successive differences of sorted times ``t`` (s), times ``scale`` (ms)."""
+    x = np.sort(np.asarray(t, dtype=np.float64).ravel())
+    return describe(np.diff(x) * scale)
+
+
+def rate_hz(t: ArrayLike) -> float | None:
+    """Mean rate of events at times ``t`` (s): (n − 1) / (last − first); None below 2 events."""
+    x = np.asarray(t, dtype=np.float64).ravel()
+    if x.size < 2:
+        return None
+    span = float(np.max(x) - np.min(x))
+    return (x.size - 1) / span if span > 0 else None
+
+
+def sequence_gaps(ids: ArrayLike, *, reset_jump: int = 1000) -> tuple[int, int]:
+    """``(lost, disordered)`` of a sequence of frame ids in arrival order.
+
+    ``lost`` is the number of ids in ``[min, max]`` that never arrived (so a late frame is not
+    counted lost); ``disordered`` counts steps with Δ <= 0 (repeats or ids going backwards).
+    A step back by more than ``reset_jump`` ids is taken as a tracking-service restart: the
+    ids before and after it are counted as separate sequences.
+    """
+    x = np.asarray(ids, dtype=np.int64).ravel()
+    if x.size < 2:
+        return 0, 0
+    d = np.diff(x)
+    cuts = np.flatnonzero(d < -reset_jump) + 1
+    lost = 0
+    for seg in np.split(x, cuts):
+        lost += int(seg.max() - seg.min() + 1 - np.unique(seg).size)
+    disordered = int(np.sum(d <= 0)) - int(cuts.size)
+    return lost, disordered
+
+
+# --------------------------------------------------------------------------------------------
+# Speeds and motion onsets
+
+
+def _gap_mask(t: FloatArray, query: FloatArray, max_gap_s: float) -> NDArray[np.bool_]:
+    """True where ``query`` lies inside a sample gap longer than ``max_gap_s`` (or outside)."""
+    idx = np.searchsorted(t, query, side="right")
+    inside = (idx > 0) & (idx < t.size)
+    left = t[np.clip(idx - 1, 0, t.size - 1)]
+    right = t[np.clip(idx, 0, t.size - 1)]
+    exact = np.zeros(query.shape, dtype=bool)
+    exact[idx > 0] = t[idx[idx > 0] - 1] == query[idx > 0]
+    return ~(exact | (inside & (right - left <= max_gap_s)))
+
+
+def resample(
+    t: ArrayLike, values: ArrayLike, query: ArrayLike, *, max_gap_s: float = 0.1
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """``(values_at_query, valid)``: linear interpolation of ``values`` (``(N, k)`` or ``(N,)``,
+    sorted times ``t``) at ``query``; ``valid`` is False outside the samples and inside gaps
+    longer than ``max_gap_s``."""
+    tt = np.asarray(t, dtype=np.float64).ravel()
+    q = np.asarray(query, dtype=np.float64).ravel()
+    v = np.asarray(values, dtype=np.float64)
+    flat = v.ndim == 1
+    vv = v.reshape(tt.size, -1)
+    if tt.size == 0:
+        shape = (q.size,) if flat else (q.size, vv.shape[1])
+        return np.full(shape, np.nan), np.zeros(q.size, dtype=bool)
+    out = np.stack([np.interp(q, tt, vv[:, k]) for k in range(vv.shape[1])], axis=1)
+    valid = ~_gap_mask(tt, q, max_gap_s)
+    return (out[:, 0] if flat else out), valid
+
+
+def speed_at(
+    t: ArrayLike,
+    pos: ArrayLike,
+    query: ArrayLike,
+    *,
+    half_window_s: float = 0.03,
+    max_gap_s: float = 0.1,
+) -> FloatArray:
+    """Speed (position unit per s) at times ``query``, by a symmetric difference.
+
+    ``speed(q) = |x(q + h) − x(q − h)| / 2h`` with ``h = half_window_s`` and ``x`` the positions
+    ``pos`` (``(N, 3)``, sorted times ``t`` in s) linearly interpolated. That is the magnitude of
+    the velocity averaged over ``[q − h, q + h]``: light, phase-free smoothing that treats
+    signals sampled at different rates identically, so a delay between two signals survives
+    exactly. NaN where ``q ± h`` falls into a sampling gap longer than ``max_gap_s`` or
+    outside the samples.
+    """
+    tt = np.asarray(t, dtype=np.float64).ravel()
+    xx = np.asarray(pos, dtype=np.float64).reshape(tt.size, -1)
+    q = np.asarray(query, dtype=np.float64).ravel()
+    if tt.size < 2:
+        return np.full(q.shape, np.nan)
+    h = float(half_window_s)
+    a, b = q - h, q + h
+    diff = np.stack(
+        [np.interp(b, tt, xx[:, k]) - np.interp(a, tt, xx[:, k]) for k in range(xx.shape[1])],
+        axis=1,
+    )
+    out: FloatArray = np.linalg.norm(diff, axis=1) / (2.0 * h)
+    bad = _gap_mask(tt, a, max_gap_s) | _gap_mask(tt, b, max_gap_s)
+    out[bad] = np.nan
+    return out
+
+
+def speed_on_grid(
+    t: ArrayLike,
+    pos: ArrayLike,
+    *,
+    dt_s: float = 0.001,
+    half_window_s: float = 0.03,
+    max_gap_s: float = 0.1,
+) -> tuple[FloatArray, FloatArray]:
+    """``(grid, speed)``: :func:`speed_at` on a uniform grid of step ``dt_s`` over ``t``."""
+    tt = np.asarray(t, dtype=np.float64).ravel()
+    if tt.size < 2:
+        return np.empty(0), np.empty(0)
+    n = int(math.floor((tt[-1] - tt[0]) / dt_s)) + 1
+    grid = tt[0] + dt_s * np.arange(n, dtype=np.float64)
+    return grid, speed_at(tt, pos, grid, half_window_s=half_window_s, max_gap_s=max_gap_s)
+
+
+def motion_onsets(
+    grid: ArrayLike, speed: ArrayLike, *, threshold: float, rest_s: float
+) -> FloatArray:
+    """Times at which ``speed`` rises above ``threshold`` after at least ``rest_s`` at rest.
+
+    "At rest" means every (non-NaN) sample of the preceding ``rest_s`` is at or below
+    ``threshold``; a NaN (gap) ends a rest period. The crossing time is interpolated linearly
+    between the two grid points that straddle it.
+    """
+    g = np.asarray(grid, dtype=np.float64).ravel()
+    v = np.asarray(speed, dtype=np.float64).ravel()
+    if g.size < 2:
+        return np.empty(0)
+    valid = np.isfinite(v)
+    below = valid & (v <= threshold)
+    above = valid & (v > threshold)
+    rises = np.flatnonzero(above[1:] & below[:-1]) + 1
+    if rises.size == 0:
+        return np.empty(0)
+    # For every index, the first index of the run of "below" samples that contains it.
+    idx = np.arange(g.size)
+    first_of_run = below & ~np.concatenate(([False], below[:-1]))
+    run_start = np.maximum.accumulate(np.where(first_of_run, idx, 0))
+    out: list[float] = []
+    for i in rises.tolist():
+        j = i - 1
+        if g[j] - g[run_start[j]] + 1e-12 < rest_s:
+            continue
+        v0, v1 = v[j], v[i]
+        frac = (threshold - v0) / (v1 - v0) if v1 != v0 else 0.0
+        out.append(float(g[j] + frac * (g[i] - g[j])))
+    return np.asarray(out, dtype=np.float64)
+
+
+def match_onsets(
+    cause: ArrayLike, effect: ArrayLike, *, window_s: float = 1.0
+) -> tuple[FloatArray, FloatArray]:
+    """Pair each cause onset with the first effect onset after it, within ``window_s``.
+
+    Each effect onset is used at most once and must come before the next cause onset (so a
+    missed response does not steal the next one). Returns ``(cause_times, delays)`` of the
+    matched pairs, delay = effect − cause (s).
+    """
+    c = np.sort(np.asarray(cause, dtype=np.float64).ravel())
+    e = np.sort(np.asarray(effect, dtype=np.float64).ravel())
+    times: list[float] = []
+    delays: list[float] = []
+    k = 0
+    for i, tc in enumerate(c):
+        nxt = c[i + 1] if i + 1 < c.size else math.inf
+        while k < e.size and e[k] < tc:
+            k += 1
+        if k < e.size and e[k] - tc <= window_s and e[k] < nxt:
+            times.append(float(tc))
+            delays.append(float(e[k] - tc))
+            k += 1
+    return np.asarray(times), np.asarray(delays)
+
+
+def estimate_gain(
+    t_hand: ArrayLike,
+    hand_mm: ArrayLike,
+    t_ref: ArrayLike,
+    ref_mm: ArrayLike,
+    *,
+    lag_s: float = 0.2,
+    min_move_mm: float = 20.0,
+) -> float | None:
+    """The motion gain robot-mm per hand-mm, from the calibrated hand vs the raw palm.
+
+    Both series are sampled at the reference times; the gain is the median, over every
+    ``lag_s`` step in which the palm moved at least ``min_move_mm``, of
+    ``|Δ ref| / |Δ hand|``. Rotations and axis permutations preserve norms, so this is
+    ``k`` (relative mode) or ``s`` (absolute mode) × 1 whatever the mount. None when the hand
+    never moved enough.
+    """
+    th = np.asarray(t_hand, dtype=np.float64).ravel()
+    tr = np.asarray(t_ref, dtype=np.float64).ravel()
+    if th.size < 2 or tr.size < 2:
+        return None
+    h = np.asarray(hand_mm, dtype=np.float64).reshape(th.size, 3)
+    r = np.asarray(ref_mm, dtype=np.float64).reshape(tr.size, 3)
+    q0 = tr[(tr - lag_s >= th[0]) & (tr <= th[-1])]
+    if q0.size == 0:
+        return None
+    q1 = q0 - lag_s
+    dh = np.linalg.norm(
+        np.stack([np.interp(q0, th, h[:, k]) - np.interp(q1, th, h[:, k]) for k in range(3)], 1),
+        axis=1,
+    )
+    dr = np.linalg.norm(
+        np.stack([np.interp(q0, tr, r[:, k]) - np.interp(q1, tr, r[:, k]) for k in range(3)], 1),
+        axis=1,
+    )
+    ok = dh >= min_move_mm
+    if int(np.sum(ok)) < 3:
+        return None
+    return float(np.median(dr[ok] / dh[ok]))
+
+
+# --------------------------------------------------------------------------------------------
+# Settled windows
+
+
+def settled_windows(t: ArrayLike, ok: ArrayLike, *, min_duration_s: float) -> list[tuple[int, int]]:
+    """Maximal runs of consecutive True in ``ok`` lasting at least ``min_duration_s``.
+
+    Returns ``(start, stop)`` index pairs (``stop`` exclusive) into ``t``; a run's duration is
+    ``t[stop - 1] − t[start]``.
+    """
+    tt = np.asarray(t, dtype=np.float64).ravel()
+    m = np.asarray(ok, dtype=bool).ravel()
+    if m.size == 0:
+        return []
+    edges = np.diff(np.concatenate(([0], m.astype(np.int8), [0])))
+    starts = np.flatnonzero(edges == 1)
+    stops = np.flatnonzero(edges == -1)
+    return [
+        (int(a), int(b))
+        for a, b in zip(starts, stops, strict=True)
+        if tt[b - 1] - tt[a] + 1e-12 >= min_duration_s
+    ]
+
+
+# --------------------------------------------------------------------------------------------
+# Synchrony
+
+
+def paired_differences(
+    keys_a: ArrayLike, values_a: ArrayLike, keys_b: ArrayLike, values_b: ArrayLike
+) -> tuple[NDArray[np.int64], FloatArray]:
+    """``(keys, b − a)`` for the keys present in both series (the first value of a repeat)."""
+    ka = np.asarray(keys_a, dtype=np.int64).ravel()
+    kb = np.asarray(keys_b, dtype=np.int64).ravel()
+    va = np.asarray(values_a, dtype=np.float64).ravel()
+    vb = np.asarray(values_b, dtype=np.float64).ravel()
+    ua, ia = np.unique(ka, return_index=True)
+    ub, ib = np.unique(kb, return_index=True)
+    common, ca, cb = np.intersect1d(ua, ub, assume_unique=True, return_indices=True)
+    return common, vb[ib[cb]] - va[ia[ca]]
+
+
+def xcorr_lag(
+    t_a: ArrayLike,
+    sig_a: ArrayLike,
+    t_b: ArrayLike,
+    sig_b: ArrayLike,
+    *,
+    dt_s: float = 0.002,
+    max_lag_s: float = 0.25,
+) -> tuple[float | None, float | None]:
+    """The lag (s) that best aligns ``b`` onto ``a``, and the peak correlation coefficient.
+
+    Both scalar signals are linearly resampled on a common grid of step ``dt_s`` over the
+    span where both exist (NaN samples are left out), and their means removed. For each lag
+    ``k·dt_s`` within ±``max_lag_s`` the Pearson correlation of ``a[i]`` with ``b[i + k]``
+    over the overlapping samples is computed; the peak is refined by a parabola through the
+    best lag and its two neighbours. A positive lag means ``b`` lags ``a``
+    (``b(t) ≈ a(t − lag)``). ``(None, None)`` when there is too little overlap or no
+    variation.
+    """
+    ta = np.asarray(t_a, dtype=np.float64).ravel()
+    tb = np.asarray(t_b, dtype=np.float64).ravel()
+    a = np.asarray(sig_a, dtype=np.float64).ravel()
+    b = np.asarray(sig_b, dtype=np.float64).ravel()
+    fa, fb = np.isfinite(a), np.isfinite(b)
+    ta, a, tb, b = ta[fa], a[fa], tb[fb], b[fb]
+    if ta.size < 4 or tb.size < 4:
+        return None, None
+    start, stop = max(ta[0], tb[0]), min(ta[-1], tb[-1])
+    max_k = int(round(max_lag_s / dt_s))
+    n = int(math.floor((stop - start) / dt_s)) + 1
+    if n < 4 * max_k + 4:
+        return None, None
+    grid = start + dt_s * np.arange(n)
+    ga = np.interp(grid, ta, a)
+    gb = np.interp(grid, tb, b)
+    ga -= ga.mean()
+    gb -= gb.mean()
+    lags = np.arange(-max_k, max_k + 1)
+    corr = np.empty(lags.size)
+    for j, k in enumerate(lags):
+        if k >= 0:
+            x, y = ga[: n - k], gb[k:]
+        else:
+            x, y = ga[-k:], gb[: n + k]
+        den = math.sqrt(float(np.dot(x, x)) * float(np.dot(y, y)))
+        corr[j] = float(np.dot(x, y)) / den if den > 0 else np.nan
+    if not np.any(np.isfinite(corr)):
+        return None, None
+    j = int(np.nanargmax(corr))
+    shift = 0.0
+    if 0 < j < corr.size - 1 and np.all(np.isfinite(corr[j - 1 : j + 2])):
+        y0, y1, y2 = corr[j - 1], corr[j], corr[j + 1]
+        den = y0 - 2.0 * y1 + y2
+        if den < 0:
+            shift = 0.5 * (y0 - y2) / den
+    return float((lags[j] + shift) * dt_s), float(corr[j])
+
+
+# --------------------------------------------------------------------------------------------
+# Gripper gestures
+
+
+def grab_transitions(
+    t: ArrayLike,
+    grab: ArrayLike,
+    *,
+    close_at: float = 0.8,
+    open_at: float = 0.2,
+) -> list[tuple[float, str]]:
+    """Grab-gesture transitions with hysteresis: ``[(time, "close" | "open"), ...]``.
+
+    The state starts unknown; the first sample ≥ ``close_at`` or ≤ ``open_at`` sets it without
+    counting a transition. Afterwards open → closed when grab ≥ ``close_at`` and closed → open
+    when grab ≤ ``open_at``; each change is one transition at the time of that sample.
+    NaN samples are skipped.
+    """
+    tt = np.asarray(t, dtype=np.float64).ravel()
+    g = np.asarray(grab, dtype=np.float64).ravel()
+    state: str | None = None
+    out: list[tuple[float, str]] = []
+    for ti, gi in zip(tt.tolist(), g.tolist(), strict=True):
+        if not math.isfinite(gi):
+            continue
+        if gi >= close_at:
+            if state == "open":
+                out.append((ti, "close"))
+            state = "closed"
+        elif gi <= open_at:
+            if state == "closed":
+                out.append((ti, "open"))
+            state = "open"
+    return out
