@@ -1,0 +1,377 @@
+"""The operator control channel of the running daemon: a Unix-domain socket, JSON lines.
+
+Protocol: the client sends one JSON object per line, ``{"cmd": "halt"}`` (``halt``, ``resume``,
+``reset`` or ``status``), and gets one JSON line back::
+
+    {"ok": true, "state": "HALT", "message": "halted", ...}
+
+A connection may carry several requests; each is answered in order. Anything malformed gets
+``{"ok": false, "state": null, "message": "<what is wrong>"}`` and never reaches the daemon's
+handler: invalid UTF-8 or JSON, a non-object, a missing or unknown ``cmd``. A line longer than
+``MAX_REQUEST_BYTES`` is answered with an error and the connection is closed, as is a client
+that sends nothing within ``read_timeout_s``.
+
+The socket file is created with mode 0600 (bound under a temporary name, restricted, then
+renamed into place, so it is never reachable with looser permissions); a stale socket left by
+a crashed daemon is replaced, a live one or any other kind of file is refused. ``close()``
+removes the file if it is still ours.
+
+``send_command`` is the synchronous client the ``teleop halt|resume|reset|status`` commands
+use; it raises ``DaemonNotRunningError`` (a ``ConnectionError``) when no daemon listens.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import inspect
+import json
+import logging
+import os
+import secrets
+import socket
+import stat
+import time
+from collections.abc import Awaitable, Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from teleop.errors import TeleopError
+
+__all__ = [
+    "COMMANDS",
+    "MAX_REQUEST_BYTES",
+    "ControlError",
+    "ControlServer",
+    "DaemonNotRunningError",
+    "Handler",
+    "default_socket_path",
+    "send_command",
+]
+
+COMMANDS: tuple[str, ...] = ("halt", "resume", "reset", "status")
+MAX_REQUEST_BYTES = 4096  # longest accepted request line, newline excluded
+MAX_RESPONSE_BYTES = 1 << 20  # the client refuses longer answers
+_SUN_PATH_MAX = 107  # sockaddr_un.sun_path is 108 bytes including the terminating NUL
+
+Handler = Callable[[str], Awaitable[Mapping[str, Any]] | Mapping[str, Any]]
+
+log = logging.getLogger(__name__)
+
+
+class ControlError(TeleopError):
+    """The control socket cannot be served or used; the message says why."""
+
+
+class DaemonNotRunningError(ControlError, ConnectionError):
+    """No teleop daemon is listening on the control socket."""
+
+
+def default_socket_path() -> Path:
+    """``$XDG_RUNTIME_DIR/teleop.sock`` if that dir exists, else ``/tmp/teleop-<uid>.sock``."""
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime and Path(runtime).is_dir():
+        return Path(runtime) / "teleop.sock"
+    return Path(f"/tmp/teleop-{os.getuid()}.sock")
+
+
+def _check_path_length(path: Path) -> None:
+    if len(os.fsencode(path)) > _SUN_PATH_MAX:
+        raise ControlError(
+            f"control socket path {str(path)!r} is longer than {_SUN_PATH_MAX} bytes, the limit "
+            "of a Unix socket address; choose a shorter path"
+        )
+
+
+def _error(message: str) -> dict[str, Any]:
+    return {"ok": False, "state": None, "message": message}
+
+
+class ControlServer:
+    """Serves operator commands on a Unix socket and hands each valid one to ``handler``.
+
+    ``handler(cmd)`` returns (or resolves to) a mapping with ``ok``, ``state`` and ``message``
+    (extra JSON-able keys are passed through, e.g. a full status). It is called on the event
+    loop, one command at a time per connection; it must not block.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        handler: Handler,
+        *,
+        read_timeout_s: float = 5.0,
+        handler_timeout_s: float = 5.0,
+        write_timeout_s: float = 2.0,
+        max_clients: int = 8,
+    ) -> None:
+        self.path = Path(path)
+        self._handler = handler
+        self.read_timeout_s = read_timeout_s
+        self.handler_timeout_s = handler_timeout_s
+        self.write_timeout_s = write_timeout_s
+        self.max_clients = max_clients
+        self._server: asyncio.Server | None = None
+        self._inode: tuple[int, int] | None = None
+        self._clients: set[asyncio.Task[None]] = set()
+
+    async def __aenter__(self) -> ControlServer:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    @property
+    def serving(self) -> bool:
+        """True between a successful ``start()`` and ``close()``."""
+        return self._server is not None
+
+    async def start(self) -> None:
+        """Create the socket file (mode 0600) and start accepting connections.
+
+        Raises ControlError when the path is unusable or another daemon already listens on it.
+        """
+        if self._server is not None:
+            raise ControlError(f"control server on {self.path} is already started")
+        path = self.path
+        _check_path_length(path)
+        if not path.parent.is_dir():
+            raise ControlError(f"directory of the control socket {str(path.parent)!r} is missing")
+        await self._remove_stale(path)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}")
+        _check_path_length(tmp)
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            sock.bind(os.fspath(tmp))
+            os.chmod(tmp, 0o600)
+            os.rename(tmp, path)
+            info = os.stat(path)
+            self._inode = (info.st_dev, info.st_ino)
+            sock.setblocking(False)
+            self._server = await asyncio.start_unix_server(
+                self._serve_client, sock=sock, limit=MAX_REQUEST_BYTES
+            )
+        except BaseException as exc:
+            sock.close()
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            if self._inode is not None:
+                self._unlink_if_ours()
+            if isinstance(exc, OSError):
+                raise ControlError(f"cannot create control socket {str(path)!r}: {exc}") from exc
+            raise
+        log.info("control socket listening on %s", path)
+
+    async def close(self) -> None:
+        """Stop serving, end open connections and remove the socket file. Idempotent."""
+        server, self._server = self._server, None
+        if server is None:
+            return
+        server.close()
+        for task in list(self._clients):
+            task.cancel()
+        if self._clients:
+            await asyncio.gather(*self._clients, return_exceptions=True)
+        await server.wait_closed()
+        self._unlink_if_ours()
+
+    # -- internals -----------------------------------------------------------------------
+
+    async def _remove_stale(self, path: Path) -> None:
+        try:
+            info = os.lstat(path)
+        except FileNotFoundError:
+            return
+        if not stat.S_ISSOCK(info.st_mode):
+            raise ControlError(f"{str(path)!r} exists and is not a socket; refusing to replace it")
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        probe.setblocking(False)
+        try:
+            await asyncio.wait_for(
+                asyncio.get_running_loop().sock_connect(probe, os.fspath(path)), 1.0
+            )
+        except (ConnectionRefusedError, FileNotFoundError):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)  # stale: nobody listens
+            log.info("removed stale control socket %s", path)
+            return
+        except (TimeoutError, OSError) as exc:
+            raise ControlError(
+                f"cannot probe existing control socket {str(path)!r}: {exc}"
+            ) from exc
+        finally:
+            probe.close()
+        raise ControlError(f"another teleop daemon is already listening on {str(path)!r}")
+
+    def _unlink_if_ours(self) -> None:
+        inode, self._inode = self._inode, None
+        if inode is None:
+            return
+        try:
+            info = os.lstat(self.path)
+        except FileNotFoundError:
+            return
+        if (info.st_dev, info.st_ino) == inode:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.path)
+
+    async def _serve_client(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        task = asyncio.current_task()
+        assert task is not None
+        if len(self._clients) >= self.max_clients:
+            await self._send(writer, _error(f"busy: already {self.max_clients} clients connected"))
+            await self._close_writer(writer)
+            return
+        self._clients.add(task)
+        try:
+            await self._requests(reader, writer)
+        except asyncio.CancelledError:
+            pass  # the server is closing
+        except (ConnectionError, TimeoutError):
+            pass  # the client went away or stopped reading
+        finally:
+            self._clients.discard(task)
+            await self._close_writer(writer)
+
+    async def _requests(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        while True:
+            try:
+                line = await asyncio.wait_for(reader.readline(), self.read_timeout_s)
+            except TimeoutError:
+                await self._send(
+                    writer,
+                    _error(f"timed out: no complete request within {self.read_timeout_s:g} s"),
+                )
+                return
+            except ValueError:  # the line overran the stream limit
+                await self._send(
+                    writer, _error(f"request longer than {MAX_REQUEST_BYTES} bytes; closing")
+                )
+                return
+            if not line:
+                return  # EOF
+            await self._send(writer, await self._respond(line))
+            if not line.endswith(b"\n"):
+                return  # a final unterminated line: the client has shut down its side
+
+    async def _respond(self, line: bytes) -> dict[str, Any]:
+        try:
+            text = line.decode("utf-8")
+        except UnicodeDecodeError:
+            return _error("request is not valid UTF-8")
+        if not text.strip():
+            return _error('empty request; send a JSON object like {"cmd": "status"}')
+        try:
+            request = json.loads(text)
+        except json.JSONDecodeError as exc:
+            return _error(f"invalid JSON: {exc.msg} at column {exc.colno}")
+        if not isinstance(request, dict):
+            return _error('request must be a JSON object like {"cmd": "status"}')
+        cmd = request.get("cmd")
+        if not isinstance(cmd, str):
+            return _error('request needs a string "cmd"; one of ' + ", ".join(COMMANDS))
+        if cmd not in COMMANDS:
+            return _error(f"unknown command {cmd!r}; expected one of {', '.join(COMMANDS)}")
+        try:
+            result = self._handler(cmd)
+            if inspect.isawaitable(result):
+                result = await asyncio.wait_for(result, self.handler_timeout_s)
+        except TimeoutError:
+            log.error("control command %r: handler did not answer in time", cmd)
+            return _error(f"the daemon did not answer {cmd!r} within {self.handler_timeout_s:g} s")
+        except Exception as exc:  # the daemon keeps serving; the operator sees the error
+            log.exception("control command %r failed", cmd)
+            return _error(f"internal error handling {cmd!r}: {type(exc).__name__}: {exc}")
+        if not isinstance(result, Mapping):
+            log.error("control handler returned %r for %r", type(result).__name__, cmd)
+            return _error(f"internal error handling {cmd!r}: handler returned no mapping")
+        response = dict(result)
+        response["ok"] = bool(response.get("ok", False))
+        response.setdefault("state", None)
+        response["message"] = str(response.get("message", ""))
+        return response
+
+    async def _send(self, writer: asyncio.StreamWriter, response: dict[str, Any]) -> None:
+        try:
+            data = json.dumps(response, separators=(",", ":"), allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            log.error("control response not JSON-able: %s", exc)
+            data = json.dumps(_error(f"internal error: response is not JSON-able ({exc})"))
+        writer.write(data.encode("utf-8") + b"\n")
+        await asyncio.wait_for(writer.drain(), self.write_timeout_s)
+
+    async def _close_writer(self, writer: asyncio.StreamWriter) -> None:
+        writer.close()
+        with contextlib.suppress(Exception, asyncio.CancelledError):
+            await asyncio.wait_for(writer.wait_closed(), self.write_timeout_s)
+
+
+def send_command(path: str | os.PathLike[str], cmd: str, timeout: float = 2.0) -> dict[str, Any]:
+    """Send one command to the daemon listening on ``path`` and return its JSON answer.
+
+    Raises ValueError for a command that does not exist, DaemonNotRunningError when no daemon
+    listens on ``path``, and ControlError when the daemon does not answer within ``timeout``
+    seconds or answers something that is not a JSON object.
+    """
+    if cmd not in COMMANDS:
+        raise ValueError(f"unknown command {cmd!r}; expected one of {', '.join(COMMANDS)}")
+    target = Path(path)
+    _check_path_length(target)
+    deadline = time.monotonic() + timeout
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        sock.settimeout(timeout)
+        try:
+            sock.connect(os.fspath(target))
+        except FileNotFoundError as exc:
+            raise DaemonNotRunningError(
+                f"no teleop daemon is running: control socket {str(target)!r} does not exist"
+            ) from exc
+        except ConnectionRefusedError as exc:
+            raise DaemonNotRunningError(
+                f"no teleop daemon is listening on {str(target)!r} (stale socket file)"
+            ) from exc
+        except PermissionError as exc:
+            raise ControlError(
+                f"permission denied on control socket {str(target)!r}: it belongs to another user"
+            ) from exc
+        except TimeoutError as exc:
+            raise ControlError(
+                f"the daemon on {str(target)!r} did not accept the connection within {timeout:g} s"
+            ) from exc
+        except OSError as exc:
+            if exc.errno == errno.ENOTSOCK:
+                raise DaemonNotRunningError(f"{str(target)!r} is not a socket") from exc
+            raise ControlError(f"cannot connect to {str(target)!r}: {exc}") from exc
+        request = json.dumps({"cmd": cmd}, separators=(",", ":")) + "\n"
+        buffer = bytearray()
+        try:
+            sock.sendall(request.encode("utf-8"))
+            while b"\n" not in buffer:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError
+                sock.settimeout(remaining)
+                chunk = sock.recv(65536)
+                if not chunk:
+                    raise ControlError(
+                        f"the daemon closed the connection without answering {cmd!r}"
+                    )
+                buffer += chunk
+                if len(buffer) > MAX_RESPONSE_BYTES:
+                    raise ControlError(f"the daemon's answer exceeds {MAX_RESPONSE_BYTES} bytes")
+        except TimeoutError as exc:
+            raise ControlError(f"the daemon did not answer {cmd!r} within {timeout:g} s") from exc
+        except (ConnectionError, BrokenPipeError) as exc:
+            raise ControlError(f"the daemon dropped the connection: {exc}") from exc
+    line = bytes(buffer.split(b"\n", 1)[0])
+    try:
+        answer = json.loads(line.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ControlError(f"the daemon's answer is not valid JSON: {exc}") from exc
+    if not isinstance(answer, dict):
+        raise ControlError("the daemon's answer is not a JSON object")
+    return answer
