@@ -637,6 +637,10 @@ class _CallbackFailed(Exception):
         self.exc = exc
 
 
+class _NoHeader(Exception):
+    """The first message was not a usable header (already counted; the link was closed)."""
+
+
 @dataclass(frozen=True, slots=True)
 class _Outcome:
     linked: bool
@@ -770,7 +774,7 @@ class TrackingClient:
             ) as ws:
                 header = await self._read_header(ws)
                 if header is None:
-                    return _Outcome(False, "no header")
+                    raise _NoHeader
                 for message in self.client_messages:
                     await ws.send(message)
                 stats.connects += 1
@@ -799,6 +803,8 @@ class TrackingClient:
                 refused = not linked and rcvd.code == CloseCode.GOING_AWAY
             else:
                 reason = "connection lost"
+        except _NoHeader:
+            reason = "no valid header"
         except (OSError, TimeoutError, WebSocketException) as exc:
             reason = f"{type(exc).__name__}: {exc}"[:120]
         except asyncio.CancelledError:
