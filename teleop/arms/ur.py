@@ -1,0 +1,414 @@
+"""The ur_rtde arm driver: one UR e-Series controller through the real ur_rtde 1.6.5 library.
+
+Per arm: an ``RTDEControlInterface`` (uploads ur_rtde's control script, sends servoL and the
+other commands) and an ``RTDEReceiveInterface`` (telemetry, its own C++ thread), both created
+in :meth:`URDriver.connect`. Every method is synchronous and is called from the arm's single
+executor thread (see ``teleop.arms.base``).
+
+ur_rtde reports most failures as ``False`` returns or bare ``RuntimeError`` s; this module
+turns them into the typed errors of ``teleop.errors``:
+
+=============================================  ===========================
+ur_rtde says                                   raised
+=============================================  ===========================
+"Could not connect", "Timeout", link down      ArmConnectionError
+"Please enable remote control on the robot!"   RemoteControlError
+"registers are already in use"                 RegistersInUseError
+False while safety_mode is a stop mode          ProtectiveStopError
+any other False / RuntimeError                 ArmCommandError
+=============================================  ===========================
+
+Watchdog: ``connect()`` arms the controller-side RTDE watchdog (``setWatchdog``) at
+``watchdog_min_hz``; every ``servoL`` package updates the watched register, so
+:meth:`kick_watchdog` only sends ``kickWatchdog`` when no servo command went out since the last
+kick. (Sending the kick right after a servoL in the same 2 ms cycle would overwrite the servo
+command id in ``input_int_register_0`` before the controller samples it, and the set-point
+would be lost.)
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Sequence
+from typing import Any, Literal
+
+from teleop.arms.base import (
+    RUNTIME_STATE_PLAYING,
+    STOPPING_SAFETY_MODES,
+    Telemetry,
+)
+from teleop.errors import (
+    ArmCommandError,
+    ArmConnectionError,
+    ArmError,
+    ProtectiveStopError,
+    RegistersInUseError,
+    RemoteControlError,
+)
+from teleop.frames import Pose
+
+log = logging.getLogger("teleop.arms.ur")
+
+# What the receive interface streams: only what read_telemetry needs.
+TELEMETRY_VARIABLES = [
+    "timestamp",
+    "actual_q",
+    "actual_TCP_pose",
+    "robot_mode",
+    "safety_mode",
+    "runtime_state",
+    "safety_status_bits",
+    "robot_status_bits",
+]
+SERVO_STOP_DECEL = 10.0  # m/s^2, ur_rtde's default for servoStop
+
+
+def _as_pose(pose: Sequence[float], arm: str) -> list[float]:
+    values = list(pose)
+    if len(values) != 6:
+        raise ArmCommandError(arm, f"servo pose must have 6 numbers, got {len(values)}")
+    for value in values:
+        if not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ArmCommandError(arm, f"servo pose must be finite numbers, got {values}")
+    return [float(v) for v in values]
+
+
+def classify_runtime_error(arm: str, host: str, exc: BaseException) -> ArmError:
+    """Map a ur_rtde RuntimeError message to the matching typed error."""
+    text = str(exc)
+    low = text.lower()
+    if "remote control" in low:
+        return RemoteControlError(
+            arm, f"{host} is not in remote control: enable it on the teach pendant ({text})"
+        )
+    if "already in use" in low:
+        return RegistersInUseError(
+            arm,
+            f"the RTDE input registers of {host} are owned by another program "
+            f"(another teleop, a URCap or an RTDE client?): {text}",
+        )
+    if "could not connect" in low or "timeout" in low or "connection" in low or "refused" in low:
+        return ArmConnectionError(arm, f"cannot reach the controller at {host}: {text}")
+    if "script" in low:
+        return ArmCommandError(arm, f"{host}: {text}")
+    return ArmConnectionError(arm, f"{host}: {text}")
+
+
+class URDriver:
+    """ArmDriver for one UR e-Series arm over ur_rtde.
+
+    Keyword arguments (stable names):
+
+    * ``frequency`` (Hz, default 500): the RTDE control/receive frequency, and the rate
+      ``init_period``/``wait_period`` pace the writer at;
+    * ``lookahead`` (s, 0.03..0.2, default 0.1) and ``gain`` (100..2000, default 300): the
+      servoL smoothing parameters;
+    * ``watchdog_min_hz`` (Hz, default 20): the controller stops the program when no servo or
+      kick arrives for ``1 / watchdog_min_hz``; 0 disables it;
+    * ``stale_after_s`` (s, default 0.1): :meth:`read_telemetry` raises ArmConnectionError when
+      the controller's timestamp has not advanced for this long;
+    * ``servo_stop_decel`` (m/s^2, default 10): deceleration of :meth:`servo_stop`;
+    * ``pacing`` (``"python"`` default, or ``"ur_rtde"``): how :meth:`init_period` /
+      :meth:`wait_period` pace the writer's loop.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        host: str,
+        *,
+        frequency: float = 500.0,
+        lookahead: float = 0.1,
+        gain: float = 300.0,
+        watchdog_min_hz: float = 20.0,
+        stale_after_s: float = 0.1,
+        servo_stop_decel: float = SERVO_STOP_DECEL,
+        pacing: Literal["python", "ur_rtde"] = "python",
+    ) -> None:
+        if not (0.0 < frequency <= 500.0):
+            raise ValueError(f"frequency must be in (0, 500] Hz, got {frequency}")
+        if not (0.03 <= lookahead <= 0.2):
+            raise ValueError(f"lookahead must be in [0.03, 0.2] s, got {lookahead}")
+        if not (100.0 <= gain <= 2000.0):
+            raise ValueError(f"gain must be in [100, 2000], got {gain}")
+        if not (0.0 <= watchdog_min_hz <= frequency):
+            raise ValueError(f"watchdog_min_hz must be in [0, frequency], got {watchdog_min_hz}")
+        if not (stale_after_s > 0.0):
+            raise ValueError(f"stale_after_s must be positive, got {stale_after_s}")
+        self.name = name
+        self.host = host
+        self.frequency = frequency
+        self.lookahead = lookahead
+        self.gain = gain
+        self.watchdog_min_hz = watchdog_min_hz
+        self.stale_after_s = stale_after_s
+        self.servo_stop_decel = servo_stop_decel
+        if pacing not in ("python", "ur_rtde"):
+            raise ValueError(f"pacing must be 'python' or 'ur_rtde', got {pacing!r}")
+        self.pacing = pacing
+        self._period = 1.0 / frequency
+        self._next_period: float | None = None
+        self._control: Any = None
+        self._receive: Any = None
+        self._servo_since_kick = False
+        self._last_timestamp = -1.0
+        self._last_timestamp_change = 0.0
+
+    # ------------------------------------------------------------------ link
+    def connect(self) -> None:
+        """Create the control and receive interfaces, upload the script, arm the watchdog."""
+        if self._control is not None:
+            return
+        import rtde_control
+        import rtde_receive
+
+        try:
+            control = rtde_control.RTDEControlInterface(self.host, self.frequency)
+        except RuntimeError as exc:
+            raise classify_runtime_error(self.name, self.host, exc) from exc
+        try:
+            receive = rtde_receive.RTDEReceiveInterface(
+                self.host, self.frequency, TELEMETRY_VARIABLES
+            )
+        except RuntimeError as exc:
+            _quietly(control.disconnect)
+            raise classify_runtime_error(self.name, self.host, exc) from exc
+        self._control = control
+        self._receive = receive
+        self._reset_staleness()
+        try:
+            self._arm_watchdog()
+        except ArmError:
+            self.disconnect()
+            raise
+        log.info("arm %s connected to %s", self.name, self.host)
+
+    def _arm_watchdog(self) -> None:
+        if self.watchdog_min_hz > 0.0:
+            if not self._call("setWatchdog", self._control.setWatchdog, self.watchdog_min_hz):
+                self._raise_refused("setWatchdog")
+
+    def disconnect(self) -> None:
+        """Stop the control script and close both interfaces. Idempotent; never raises."""
+        control, receive = self._control, self._receive
+        self._control = None
+        self._receive = None
+        if control is not None:
+            _quietly(control.stopScript)
+            _quietly(control.disconnect)
+        if receive is not None:
+            _quietly(receive.disconnect)
+
+    def _require(self) -> tuple[Any, Any]:
+        if self._control is None or self._receive is None:
+            raise ArmConnectionError(self.name, f"not connected to {self.host}")
+        return self._control, self._receive
+
+    def _call(self, what: str, method: Any, *args: Any) -> Any:
+        try:
+            return method(*args)
+        except RuntimeError as exc:
+            raise classify_runtime_error(self.name, self.host, exc) from exc
+
+    def _raise_refused(self, what: str) -> None:
+        """A command returned False: say why as precisely as the telemetry allows."""
+        control, receive = self._require()
+        if not control.isConnected() or not receive.isConnected():
+            raise ArmConnectionError(
+                self.name, f"{what} failed: the RTDE link to {self.host} is down"
+            )
+        try:
+            safety = int(receive.getSafetyMode())
+            runtime = int(receive.getRuntimeState())
+        except RuntimeError as exc:
+            raise ArmConnectionError(
+                self.name, f"{what} failed and telemetry is gone: {exc}"
+            ) from exc
+        if safety in STOPPING_SAFETY_MODES:
+            raise ProtectiveStopError(
+                self.name, f"{what} refused: the controller is in safety mode {safety} (stopped)"
+            )
+        if runtime != RUNTIME_STATE_PLAYING:
+            raise ArmCommandError(
+                self.name,
+                f"{what} refused: the control script is not running (runtime state {runtime}; "
+                "stopped by the RTDE watchdog, the pendant or stopScript?)",
+            )
+        raise ArmCommandError(self.name, f"{what} was refused by the controller")
+
+    # ------------------------------------------------------------------ commands
+    def servo(self, pose: Pose, dt: float) -> None:
+        """Send one servoL set-point governing the next ``dt`` seconds."""
+        control, _ = self._require()
+        target = _as_pose(pose, self.name)
+        if not (0.0 < dt <= 1.0):
+            raise ArmCommandError(self.name, f"servo dt must be in (0, 1] s, got {dt}")
+        ok = self._call("servoL", control.servoL, target, 0.0, 0.0, dt, self.lookahead, self.gain)
+        if not ok:
+            self._raise_refused("servoL")
+        self._servo_since_kick = True
+
+    def servo_stop(self) -> None:
+        """Leave servo mode and decelerate to rest.
+
+        A no-op when the controller has already stopped the arm (safety stop or no program).
+        """
+        control, receive = self._require()
+        ok = self._call("servoStop", control.servoStop, self.servo_stop_decel)
+        if ok:
+            return
+        try:
+            safety = int(receive.getSafetyMode())
+            runtime = int(receive.getRuntimeState())
+        except RuntimeError as exc:
+            raise ArmConnectionError(self.name, f"servoStop failed: {exc}") from exc
+        if safety in STOPPING_SAFETY_MODES or runtime != RUNTIME_STATE_PLAYING:
+            return  # already at rest: the controller stopped it
+        self._raise_refused("servoStop")
+
+    def trigger_protective_stop(self) -> None:
+        """Ask the controller for a protective stop."""
+        control, receive = self._require()
+        self._call("triggerProtectiveStop", control.triggerProtectiveStop)
+        # ur_rtde returns False when the stop arrives before the "done" signal; what counts
+        # is that the controller now reports the stop.
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline:
+            try:
+                if int(receive.getSafetyMode()) in STOPPING_SAFETY_MODES:
+                    return
+            except RuntimeError as exc:
+                raise ArmConnectionError(self.name, f"triggerProtectiveStop: {exc}") from exc
+            time.sleep(0.002)
+        raise ArmCommandError(self.name, "triggerProtectiveStop: no safety stop reported in 0.5 s")
+
+    def kick_watchdog(self) -> None:
+        """Feed the controller's RTDE watchdog (skipped when a servoL already fed it)."""
+        control, _ = self._require()
+        if self._servo_since_kick:
+            self._servo_since_kick = False
+            return
+        if not self._call("kickWatchdog", control.kickWatchdog):
+            self._raise_refused("kickWatchdog")
+
+    def recover(self) -> None:
+        """Unlock a protective stop (dashboard), re-upload the script, re-arm the watchdog."""
+        import dashboard_client
+
+        if self._control is None:
+            self.connect()
+        control, receive = self._require()
+        if not control.isConnected() or not receive.isConnected():
+            self.disconnect()
+            self.connect()
+            control, receive = self._require()
+        dashboard = dashboard_client.DashboardClient(self.host)
+        try:
+            dashboard.connect()
+            if int(receive.getSafetyMode()) in STOPPING_SAFETY_MODES:
+                dashboard.unlockProtectiveStop()
+        except RuntimeError as exc:
+            raise ArmCommandError(
+                self.name, f"dashboard at {self.host} could not unlock the stop: {exc}"
+            ) from exc
+        finally:
+            _quietly(dashboard.disconnect)
+        deadline = time.monotonic() + 1.0
+        while int(receive.getSafetyMode()) in STOPPING_SAFETY_MODES:
+            if time.monotonic() > deadline:
+                raise ProtectiveStopError(self.name, "the protective stop did not release in 1 s")
+            time.sleep(0.005)
+        if not self._call("reuploadScript", control.reuploadScript):
+            self._raise_refused("reuploadScript")
+        self._reset_staleness()
+        self._arm_watchdog()
+        log.info("arm %s recovered", self.name)
+
+    # ------------------------------------------------------------------ telemetry
+    def _reset_staleness(self) -> None:
+        self._last_timestamp = -1.0
+        self._last_timestamp_change = time.monotonic()
+
+    def read_telemetry(self) -> Telemetry:
+        """Read the newest state. Raises ArmConnectionError when the link is down or stale."""
+        _, receive = self._require()
+        try:
+            if not receive.isConnected():
+                raise ArmConnectionError(self.name, f"RTDE receive link to {self.host} lost")
+            timestamp = float(receive.getTimestamp())
+            pose = receive.getActualTCPPose()
+            joints = receive.getActualQ()
+            robot_mode = int(receive.getRobotMode())
+            safety_mode = int(receive.getSafetyMode())
+            runtime_state = int(receive.getRuntimeState())
+        except RuntimeError as exc:
+            raise ArmConnectionError(
+                self.name, f"telemetry from {self.host} failed: {exc}"
+            ) from exc
+        now = time.monotonic()
+        if timestamp != self._last_timestamp:
+            self._last_timestamp = timestamp
+            self._last_timestamp_change = now
+        elif now - self._last_timestamp_change > self.stale_after_s:
+            raise ArmConnectionError(
+                self.name,
+                f"telemetry from {self.host} is stale: controller timestamp {timestamp:.3f} s "
+                f"unchanged for {(now - self._last_timestamp_change) * 1000:.0f} ms",
+            )
+        if len(pose) != 6 or len(joints) != 6:
+            raise ArmConnectionError(self.name, f"telemetry from {self.host} has no pose yet")
+        return Telemetry(
+            tcp_pose=(pose[0], pose[1], pose[2], pose[3], pose[4], pose[5]),
+            joints=(joints[0], joints[1], joints[2], joints[3], joints[4], joints[5]),
+            robot_mode=robot_mode,
+            safety_mode=safety_mode,
+            runtime_state=runtime_state,
+            controller_time_s=timestamp,
+            read_ns=time.monotonic_ns(),
+        )
+
+    # ------------------------------------------------------------------ pacing
+    def init_period(self) -> object:
+        """Start of a servo period; pass the returned token to :meth:`wait_period`.
+
+        ``pacing="python"`` (default): the token is the period's scheduled start on an
+        absolute grid of ``1 / frequency`` (so the mean period is exact and a late cycle does
+        not shift the ones after it); ``pacing="ur_rtde"``: ur_rtde's ``initPeriod``.
+        """
+        if self.pacing == "ur_rtde":
+            control, _ = self._require()
+            token: object = control.initPeriod()
+            return token
+        now = time.perf_counter()
+        scheduled = self._next_period
+        if scheduled is None or now - scheduled > self._period or scheduled - now > self._period:
+            scheduled = now  # first period, or fell a whole period behind: re-phase
+        return scheduled
+
+    def wait_period(self, token: object) -> None:
+        """Sleep until one period after ``token`` (``pacing="ur_rtde"``: ``waitPeriod``).
+
+        The Python pacer sleeps with the GIL released and never spins; ur_rtde's
+        ``waitPeriod`` also releases the GIL but busy-waits the last part of each period,
+        costing CPU the other arm and the event loop need on a small machine.
+        """
+        if self.pacing == "ur_rtde":
+            control, _ = self._require()
+            control.waitPeriod(token)
+            return
+        if not isinstance(token, float):
+            raise TypeError("wait_period needs the token init_period returned")
+        deadline = token + self._period
+        self._next_period = deadline
+        delay = deadline - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+
+
+def _quietly(method: Any) -> None:
+    try:
+        method()
+    except Exception as exc:  # noqa: BLE001 - the stop path must never raise
+        log.debug("ignored during disconnect: %r", exc)

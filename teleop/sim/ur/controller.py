@@ -1,0 +1,727 @@
+"""The simulated controller's brain: robot model, ur_rtde script emulation, safety.
+
+No sockets and no clock here: the server calls :meth:`Controller.step` once per control cycle
+with the cycle's time, and :meth:`Controller.apply_inputs` with each RTDE input package when it
+takes effect. Everything the RTDE outputs report comes from :meth:`Controller.outputs`.
+
+Script emulation (the register protocol of ur_rtde 1.6.5's ``rtde_control`` script), each cycle
+while the program plays and is not blocked in a command:
+
+* real-time commands (servoL 24, servoJ 11, speedJ 9, speedL 10 and the other ids the script
+  treats as real-time) are applied and ``output_int_register_0`` = 1 (ready);
+* command 0 clears "executing" and writes 1;
+* any other command runs once if not executing; a blocking one (a synchronous move or stop)
+  holds the loop until the motion ends; then ``output_int_register_0`` = 2 (done).
+
+Motion model: joint positions ``q`` integrate each cycle. Servo commands are converted to a
+joint target (servoL via inverse kinematics seeded with the previous target) and tracked by a
+first-order lag with time constant ``lookahead_time * sqrt(300 / gain)`` (+ one cycle),
+clamped by the UR3e joint speed limits. Moves follow trapezoidal profiles. Stops decelerate.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from teleop import kinematics as kin
+from teleop.sim.ur.rtde import Value
+
+log = logging.getLogger("teleop.sim.ur")
+
+RUNTIME_STOPPED = 1
+RUNTIME_PLAYING = 2
+RUNTIME_PAUSED = 4
+ROBOT_MODE_RUNNING = 7
+SAFETY_NORMAL = 1
+SAFETY_PROTECTIVE_STOP = 3
+JOINT_RUNNING_MODE = 253
+
+COMMAND_NAMES: dict[int, str] = {
+    0: "clear",
+    1: "moveJ",
+    2: "moveJ_IK",
+    3: "moveL",
+    4: "moveL_FK",
+    9: "speedJ",
+    10: "speedL",
+    11: "servoJ",
+    15: "speedStop",
+    16: "servoStop",
+    24: "servoL",
+    31: "triggerProtectiveStop",
+    33: "stopL",
+    34: "stopJ",
+    35: "setWatchdog",
+    255: "stopScript",
+}
+REALTIME_COMMANDS = frozenset({24, 11, 9, 10, 6, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71})
+# A servo set-point whose joints differ from the previous one by more than this is refused
+# with a protective stop, as a real controller refuses a jump.
+MAX_SERVO_STEP_RAD = 0.25
+PROTECTIVE_STOP_DECEL = 20.0  # rad/s^2
+PROGRAM_STOP_DECEL = 10.0  # rad/s^2
+TOOL_LEVER_M = 0.25  # converts a tool deceleration (m/s^2) into a joint one (rad/s^2)
+ROTATION_SPEED = math.pi / 2  # rad/s, the orientation part of moveL
+ROTATION_ACCEL = math.pi  # rad/s^2
+
+EventSink = Callable[[str, dict[str, object]], None]
+
+
+def _trapezoid_duration(distance: float, speed: float, accel: float) -> float:
+    if distance <= 0.0:
+        return 0.0
+    speed = max(speed, 1e-6)
+    accel = max(accel, 1e-6)
+    ramp = speed / accel
+    if distance < speed * ramp:  # triangular: never reaches full speed
+        return 2.0 * math.sqrt(distance / accel)
+    return distance / speed + ramp
+
+
+def _trapezoid_fraction(t: float, duration: float) -> float:
+    """Fraction of the path done at t for a symmetric profile (smoothstep-like, monotone)."""
+    if duration <= 0.0 or t >= duration:
+        return 1.0
+    if t <= 0.0:
+        return 0.0
+    # A symmetric trapezoid with 1/4 of the time in each ramp.
+    ramp = duration / 4.0
+    v = 1.0 / (duration - ramp)  # peak speed in fraction/s
+    a = v / ramp
+    if t < ramp:
+        return 0.5 * a * t * t
+    if t > duration - ramp:
+        left = duration - t
+        return 1.0 - 0.5 * a * left * left
+    return 0.5 * a * ramp * ramp + v * (t - ramp)
+
+
+@dataclass(slots=True)
+class _Move:
+    kind: str  # "joint" or "linear"
+    start_time: float
+    duration: float
+    q0: np.ndarray
+    q1: np.ndarray
+    p0: np.ndarray | None = None  # (4, 4) for linear moves
+    rot_axis_angle: np.ndarray | None = None  # rotation vector from p0 to p1 orientation
+    dp: np.ndarray | None = None
+    blocking: bool = True
+
+
+@dataclass(slots=True)
+class ControllerState:
+    """Mutable controller state (the server reads it under its lock)."""
+
+    q: np.ndarray
+    qd: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    qdd: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    target_q: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    mode: str = "idle"  # idle, servo, speed, move, stopping
+    runtime_state: int = RUNTIME_STOPPED
+    safety_mode: int = SAFETY_NORMAL
+    program_name: str = ""
+    reg_offset_int: int = 0
+    reg_offset_float: int = 0
+    executing: bool = False
+    blocked: bool = False  # inside a blocking command
+    watchdog_hz: float = 0.0
+    last_watchdog_input_ns: int = 0  # monotonic ns when the last U updating it took effect
+    last_watchdog_received_ns: int = 0  # monotonic ns when that U arrived
+    std_do: int = 0
+    conf_do: int = 0
+    tool_do: int = 0
+    speed_slider: float = 1.0
+    analog_out: tuple[float, float] = (0.0, 0.0)
+
+
+class Controller:
+    """The simulated UR3e controller state machine; see the module docstring."""
+
+    def __init__(
+        self,
+        *,
+        rate_hz: float = 500.0,
+        initial_q: tuple[float, ...] = kin.HOME_Q,
+        tcp_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        events: EventSink | None = None,
+    ) -> None:
+        if rate_hz <= 0 or not math.isfinite(rate_hz):
+            raise ValueError(f"rate_hz must be a positive number, got {rate_hz}")
+        self.dt = 1.0 / rate_hz
+        q = np.array(initial_q, dtype=np.float64)
+        self.state = ControllerState(q=q.copy(), target_q=q.copy())
+        self.tcp_offset = np.array(tcp_offset, dtype=np.float64)
+        self.int_in: dict[int, int] = {}
+        self.double_in: dict[int, float] = {}
+        self.int_out: dict[int, int] = {}
+        self.double_out: dict[int, float] = {}
+        self._events = events or (lambda _name, _fields: None)
+        self._now = 0.0
+        self._now_ns = 0
+        self._move: _Move | None = None
+        self._stop_decel = 0.0
+        self._servo_tau = 0.1
+        self._speed_target = np.zeros(6)
+        self._speed_accel = 1.0
+        self._speed_tool: np.ndarray | None = None
+        self._async_running = False
+        self._async_wr_count = 0
+        self._async_op_id = 0
+        self._unsupported_logged: set[int] = set()
+        self._last_ik_warning = -1.0
+        self._flange = kin.forward_matrix(q)
+        self._tcp_speed = np.zeros(6)
+
+    # ------------------------------------------------------------------ registers
+    def _in_int(self, index: int) -> int:
+        return self.int_in.get(index + self.state.reg_offset_int, 0)
+
+    def _in_double(self, index: int) -> float:
+        return self.double_in.get(index + self.state.reg_offset_float, 0.0)
+
+    def _in_vector(self, first: int) -> np.ndarray:
+        return np.array([self._in_double(first + i) for i in range(6)])
+
+    def _out_int(self, index: int, value: int) -> None:
+        self.int_out[index + self.state.reg_offset_int] = value
+
+    def apply_inputs(self, values: dict[str, Value], received_ns: int, effective_ns: int) -> None:
+        """Take one RTDE input package into the registers (called when it takes effect).
+
+        ``received_ns`` is its arrival and ``effective_ns`` when it takes effect (arrival plus
+        the simulated latency), both ``time.monotonic_ns()``.
+        """
+        st = self.state
+        for name, value in values.items():
+            if name.startswith("input_int_register_"):
+                index = int(name[19:])
+                assert isinstance(value, int)
+                self.int_in[index] = value
+                if index == st.reg_offset_int:
+                    st.last_watchdog_input_ns = effective_ns
+                    st.last_watchdog_received_ns = received_ns
+            elif name.startswith("input_double_register_"):
+                assert isinstance(value, float)
+                self.double_in[int(name[22:])] = value
+        self._apply_io(values)
+
+    def _apply_io(self, values: dict[str, Value]) -> None:
+        st = self.state
+        pairs = (
+            ("standard_digital_output_mask", "standard_digital_output", "std_do"),
+            ("configurable_digital_output_mask", "configurable_digital_output", "conf_do"),
+            ("tool_digital_output_mask", "tool_digital_output", "tool_do"),
+        )
+        for mask_name, value_name, attr in pairs:
+            if mask_name in values and value_name in values:
+                mask = int(values[mask_name])  # type: ignore[arg-type]
+                bits = int(values[value_name])  # type: ignore[arg-type]
+                old = int(getattr(st, attr))
+                setattr(st, attr, (old & ~mask) | (bits & mask))
+        if "speed_slider_mask" in values and "speed_slider_fraction" in values:
+            if int(values["speed_slider_mask"]):  # type: ignore[arg-type]
+                fraction = float(values["speed_slider_fraction"])  # type: ignore[arg-type]
+                st.speed_slider = min(1.0, max(0.0, fraction))
+        if "standard_analog_output_mask" in values:
+            mask = int(values["standard_analog_output_mask"])  # type: ignore[arg-type]
+            a0, a1 = st.analog_out
+            if mask & 1 and "standard_analog_output_0" in values:
+                a0 = float(values["standard_analog_output_0"])  # type: ignore[arg-type]
+            if mask & 2 and "standard_analog_output_1" in values:
+                a1 = float(values["standard_analog_output_1"])  # type: ignore[arg-type]
+            st.analog_out = (a0, a1)
+
+    # ------------------------------------------------------------------ program
+    def start_program(self, name: str, reg_offset_int: int, reg_offset_float: int) -> None:
+        """A program arrived on the script port: (re)start it as the ur_rtde control script."""
+        st = self.state
+        if st.runtime_state != RUNTIME_STOPPED:
+            self.stop_program("replaced by a new program")
+        if st.safety_mode != SAFETY_NORMAL:
+            log.warning("program %s refused: safety mode %d", name, st.safety_mode)
+            self._events("program_refused", {"reason": "safety stop", "program": name})
+            return
+        st.program_name = name
+        st.reg_offset_int = reg_offset_int
+        st.reg_offset_float = reg_offset_float
+        st.runtime_state = RUNTIME_PLAYING
+        st.watchdog_hz = 0.0
+        st.blocked = False
+        # A command left in the register by the previous program is not re-run.
+        st.executing = self._in_int(0) != 0
+        self._async_running = False
+        self._write_async(-1)
+        self._out_int(0, 1)
+        self._events("program_started", {"program": name, "reg_offset_int": reg_offset_int})
+        log.info("program %s started (register offset %d)", name, reg_offset_int)
+
+    def stop_program(self, reason: str, decel: float = PROGRAM_STOP_DECEL) -> None:
+        """End the running program and bring the arm to rest."""
+        st = self.state
+        if st.runtime_state == RUNTIME_STOPPED:
+            return
+        st.runtime_state = RUNTIME_STOPPED
+        st.watchdog_hz = 0.0
+        st.blocked = False
+        st.executing = False
+        if self._async_running:
+            self._async_running = False
+            self._write_async(-1)
+        self._begin_stop(decel)
+        self._events("program_stopped", {"reason": reason})
+        log.info("program stopped: %s", reason)
+
+    def pause_program(self) -> None:
+        """Dashboard ``pause``: stop motion, stop processing commands."""
+        if self.state.runtime_state == RUNTIME_PLAYING:
+            self.state.runtime_state = RUNTIME_PAUSED
+            self._begin_stop(PROGRAM_STOP_DECEL)
+            self._events("program_paused", {})
+
+    def play_program(self) -> bool:
+        """Dashboard ``play``: resume a paused program or restart the last one."""
+        st = self.state
+        if st.safety_mode != SAFETY_NORMAL:
+            return False
+        if st.runtime_state == RUNTIME_PAUSED:
+            st.runtime_state = RUNTIME_PLAYING
+            self._events("program_resumed", {})
+            return True
+        if st.runtime_state == RUNTIME_STOPPED and st.program_name:
+            self.start_program(st.program_name, st.reg_offset_int, st.reg_offset_float)
+            return True
+        return st.runtime_state == RUNTIME_PLAYING
+
+    # ------------------------------------------------------------------ safety
+    def protective_stop(self, reason: str) -> None:
+        """Enter a protective stop: safety mode 3, program stopped, fast deceleration."""
+        st = self.state
+        if st.safety_mode == SAFETY_PROTECTIVE_STOP:
+            return
+        st.safety_mode = SAFETY_PROTECTIVE_STOP
+        self._events("protective_stop", {"reason": reason})
+        log.warning("protective stop: %s", reason)
+        self.stop_program(f"protective stop ({reason})", PROTECTIVE_STOP_DECEL)
+        self._begin_stop(PROTECTIVE_STOP_DECEL)
+
+    def unlock_protective_stop(self) -> None:
+        """Dashboard ``unlock protective stop``."""
+        if self.state.safety_mode == SAFETY_PROTECTIVE_STOP:
+            self.state.safety_mode = SAFETY_NORMAL
+            self._events("protective_stop_released", {})
+            log.info("protective stop released")
+
+    # ------------------------------------------------------------------ cycle
+    def step(self, now: float, now_ns: int) -> None:
+        """One control cycle at controller time ``now`` (s)."""
+        self._now = now
+        self._now_ns = now_ns
+        st = self.state
+        if st.runtime_state == RUNTIME_PLAYING:
+            silent_ns = now_ns - st.last_watchdog_input_ns
+            if st.watchdog_hz > 0.0 and silent_ns > 1e9 / st.watchdog_hz:
+                self._events(
+                    "watchdog",
+                    {
+                        "last_update_ns": st.last_watchdog_received_ns,
+                        "last_effective_ns": st.last_watchdog_input_ns,
+                        "min_frequency": st.watchdog_hz,
+                    },
+                )
+                self.stop_program("RTDE watchdog: input_int_register not updated in time")
+            else:
+                self._script_cycle()
+        self._integrate()
+
+    def _script_cycle(self) -> None:
+        st = self.state
+        if st.blocked:
+            return
+        cmd = self._in_int(0)
+        if cmd in REALTIME_COMMANDS:
+            self._realtime(cmd)
+            if st.runtime_state == RUNTIME_PLAYING:
+                self._out_int(0, 1)
+        elif cmd == 0:
+            st.executing = False
+            self._out_int(0, 1)
+        elif not st.executing:
+            st.executing = True
+            blocking = self._run_command(cmd)
+            if st.runtime_state != RUNTIME_PLAYING:
+                return
+            if blocking:
+                st.blocked = True
+            else:
+                self._out_int(0, 2)
+
+    def _finish_blocking(self) -> None:
+        if self.state.blocked:
+            self.state.blocked = False
+            self._out_int(0, 2)
+
+    def _write_async(self, value: int) -> None:
+        self._async_wr_count = (self._async_wr_count + 1) % 128
+        if value == 0:
+            self._async_op_id = (self._async_op_id + 1) % 128
+        reg = self._async_wr_count * 65536 + self._async_op_id * 16777216
+        if value >= 0:
+            reg += min(value, 32767) + 32768
+        self._out_int(2, reg)
+
+    # ------------------------------------------------------------------ commands
+    def _realtime(self, cmd: int) -> None:
+        st = self.state
+        if cmd in (24, 11):
+            if cmd == 24:
+                pose = self._in_vector(0)
+                seed = st.target_q if st.mode == "servo" else st.q
+                solution = kin.inverse(pose, seed)
+                if solution is None:
+                    self._warn_ik(pose)
+                    self.stop_program("servoL: inverse kinematics failed")
+                    return
+                target = np.array(solution)
+            else:
+                target = self._in_vector(0)
+            reference = st.target_q if st.mode == "servo" else st.q
+            jump = float(np.max(np.abs(target - reference)))
+            if jump > MAX_SERVO_STEP_RAD:
+                self.protective_stop(
+                    f"{COMMAND_NAMES[cmd]} set-point {jump:.3f} rad from the previous one"
+                )
+                return
+            if not kin.within_joint_limits(target):
+                self.protective_stop(f"{COMMAND_NAMES[cmd]} target outside the joint limits")
+                return
+            lookahead = min(max(self._in_double(9), 0.03), 0.2)
+            gain = min(max(self._in_double(10), 100.0), 2000.0)
+            self._servo_tau = lookahead * math.sqrt(300.0 / gain) + self.dt
+            st.target_q = target
+            self._abort_move()
+            st.mode = "servo"
+        elif cmd in (9, 10):
+            accel = self._in_double(6)
+            self._speed_accel = accel if accel > 0 else 1.0
+            if cmd == 9:
+                self._speed_target = self._in_vector(0)
+                self._speed_tool = None
+            else:
+                self._speed_tool = self._in_vector(0)
+            self._abort_move()
+            st.mode = "speed"
+        elif cmd not in self._unsupported_logged:
+            self._unsupported_logged.add(cmd)
+            log.warning("real-time command %d is not simulated; acknowledged only", cmd)
+
+    def _run_command(self, cmd: int) -> bool:
+        """Run a non-real-time command; True when it blocks until its motion ends."""
+        st = self.state
+        if cmd in (1, 2, 3, 4):
+            vec = self._in_vector(0)
+            speed = self._in_double(6)
+            accel = self._in_double(7)
+            asynchronous = self._in_int(1) == 1
+            return self._start_move(cmd, vec, speed, accel, asynchronous)
+        if cmd in (15, 16):
+            self._abort_move()
+            decel = self._in_double(0)
+            decel = decel if decel > 0 else 10.0
+            self._begin_stop(decel / TOOL_LEVER_M if cmd == 16 else decel)
+            return st.mode == "stopping"
+        if cmd in (33, 34):
+            decel = self._in_double(0)
+            decel = decel if decel > 0 else (10.0 if cmd == 33 else 2.0)
+            asynchronous = self._in_int(1) == 1
+            if self._async_running:
+                self._async_running = False
+                self._write_async(-1)
+            self._abort_move()
+            self._begin_stop(decel / TOOL_LEVER_M if cmd == 33 else decel)
+            return st.mode == "stopping" and not asynchronous
+        if cmd == 31:
+            self.protective_stop("triggerProtectiveStop")
+            return False
+        if cmd == 35:
+            frequency = self._in_double(0)
+            st.watchdog_hz = frequency if frequency > 0 else 0.0
+            st.last_watchdog_input_ns = self._now_ns
+            self._events("watchdog_set", {"min_frequency": st.watchdog_hz})
+            return False
+        if cmd == 255:
+            self._out_int(0, 2)
+            self.stop_program("stopScript")
+            return False
+        if cmd not in self._unsupported_logged:
+            self._unsupported_logged.add(cmd)
+            log.warning("command %d is not simulated; reported done", cmd)
+        return False
+
+    def _warn_ik(self, pose: np.ndarray) -> None:
+        if self._now - self._last_ik_warning > 1.0:
+            self._last_ik_warning = self._now
+            log.warning("no inverse kinematics solution for %s", np.round(pose, 4).tolist())
+        self._events("ik_failure", {"pose": pose.tolist()})
+
+    def _start_move(
+        self, cmd: int, vec: np.ndarray, speed: float, accel: float, asynchronous: bool
+    ) -> bool:
+        st = self.state
+        q0 = st.q.copy()
+        if cmd in (1, 2):  # joint move
+            if cmd == 2:
+                solution = kin.inverse(vec, q0)
+                if solution is None:
+                    self._warn_ik(vec)
+                    self.stop_program("moveJ_IK: inverse kinematics failed")
+                    return False
+                q1 = np.array(solution)
+            else:
+                q1 = vec
+            if not kin.within_joint_limits(q1):
+                self.stop_program("moveJ: target outside the joint limits")
+                return False
+            delta = np.abs(q1 - q0)
+            lead = float(np.max(delta))
+            limits = np.array(kin.JOINT_SPEED_LIMITS)
+            speed = max(speed, 1e-3)
+            for i in range(6):
+                if delta[i] > 1e-12:
+                    speed = min(speed, float(limits[i]) * lead / float(delta[i]))
+            duration = _trapezoid_duration(lead, speed, max(accel, 1e-3))
+            move = _Move("joint", self._now, duration, q0, q1, blocking=not asynchronous)
+        else:  # linear move
+            p1 = kin.forward_matrix(vec) if cmd == 4 else kin.pose_to_matrix(vec)
+            p0 = kin.forward_matrix(q0)
+            dp = p1[:3, 3] - p0[:3, 3]
+            rot = kin.matrix_to_rotvec(p1[:3, :3] @ p0[:3, :3].T)
+            duration = max(
+                _trapezoid_duration(float(np.linalg.norm(dp)), max(speed, 1e-3), accel),
+                _trapezoid_duration(float(np.linalg.norm(rot)), ROTATION_SPEED, ROTATION_ACCEL),
+            )
+            move = _Move(
+                "linear", self._now, duration, q0, q0.copy(), p0, rot, dp, not asynchronous
+            )
+            # Validate the path before moving (a real controller refuses an impossible movel).
+            seed = q0
+            for k in range(1, 21):
+                pose_k = self._linear_pose(move, k / 20.0)
+                solution = kin.inverse(kin.matrix_to_pose(pose_k), seed)
+                if solution is None:
+                    self._warn_ik(np.array(kin.matrix_to_pose(pose_k)))
+                    self.stop_program("moveL: inverse kinematics failed along the path")
+                    return False
+                seed = np.array(solution)
+            move.q1 = seed
+        self._move = move
+        st.mode = "move"
+        if asynchronous:
+            self._async_running = True
+            self._write_async(0)
+        return not asynchronous
+
+    @staticmethod
+    def _linear_pose(move: _Move, s: float) -> np.ndarray:
+        assert move.p0 is not None and move.dp is not None and move.rot_axis_angle is not None
+        pose = np.eye(4)
+        pose[:3, :3] = kin.rotvec_to_matrix(move.rot_axis_angle * s) @ move.p0[:3, :3]
+        pose[:3, 3] = move.p0[:3, 3] + move.dp * s
+        return pose
+
+    def _abort_move(self) -> None:
+        if self._move is not None:
+            self._move = None
+            if self._async_running:
+                self._async_running = False
+                self._write_async(-1)
+
+    def _begin_stop(self, decel: float) -> None:
+        st = self.state
+        self._move = None
+        self._stop_decel = max(decel, 0.1)
+        if float(np.max(np.abs(st.qd))) < 1e-9:
+            st.qd = np.zeros(6)
+            st.mode = "idle"
+            st.target_q = st.q.copy()
+        else:
+            st.mode = "stopping"
+
+    # ------------------------------------------------------------------ motion
+    def _integrate(self) -> None:
+        st = self.state
+        dt = self.dt
+        q_old = st.q.copy()
+        qd_old = st.qd.copy()
+        limits = np.array(kin.JOINT_SPEED_LIMITS)
+        if st.mode == "servo":
+            alpha = 1.0 - math.exp(-dt / self._servo_tau)
+            step = (st.target_q - st.q) * alpha
+            st.q = st.q + np.clip(step, -limits * dt, limits * dt)
+        elif st.mode == "speed":
+            if self._speed_tool is not None:
+                jac = kin.jacobian(st.q)
+                self._speed_target = np.linalg.lstsq(jac, self._speed_tool, rcond=1e-6)[0]
+            desired = np.clip(self._speed_target * st.speed_slider, -limits, limits)
+            change = np.clip(desired - st.qd, -self._speed_accel * dt, self._speed_accel * dt)
+            st.q = st.q + (st.qd + change) * dt
+        elif st.mode == "move" and self._move is not None:
+            move = self._move
+            elapsed = self._now - move.start_time
+            s = _trapezoid_fraction(elapsed, move.duration)
+            if move.kind == "joint":
+                st.q = move.q0 + (move.q1 - move.q0) * s
+            else:
+                pose = kin.matrix_to_pose(self._linear_pose(move, s))
+                solution = kin.inverse(pose, st.q)
+                if solution is None:
+                    self._warn_ik(np.array(pose))
+                    self.stop_program("moveL: inverse kinematics failed")
+                else:
+                    st.q = np.array(solution)
+            if elapsed >= move.duration:
+                st.q = move.q1.copy() if move.kind == "joint" else st.q
+                self._move = None
+                st.mode = "idle"
+                if self._async_running:
+                    self._async_running = False
+                    self._write_async(-1)
+                if move.blocking:
+                    self._finish_blocking()
+        elif st.mode == "stopping":
+            speed = float(np.max(np.abs(st.qd)))
+            new_speed = max(0.0, speed - self._stop_decel * dt)
+            st.qd = st.qd * (new_speed / speed) if speed > 0 else np.zeros(6)
+            st.q = st.q + st.qd * dt
+            if new_speed <= 0.0:
+                st.mode = "idle"
+                st.qd = np.zeros(6)
+                self._finish_blocking()
+        lower = np.array(kin.JOINT_LOWER)
+        upper = np.array(kin.JOINT_UPPER)
+        st.q = np.clip(st.q, lower, upper)
+        if st.mode != "stopping":
+            st.qd = (st.q - q_old) / dt
+        st.qdd = (st.qd - qd_old) / dt
+        if st.mode != "servo":
+            st.target_q = st.q.copy()
+        self._flange = kin.forward_matrix(st.q)
+        jac = kin.jacobian(st.q)
+        self._tcp_speed = jac @ st.qd
+
+    # ------------------------------------------------------------------ outputs
+    def tcp_pose(self) -> tuple[float, ...]:
+        """The reported actual TCP pose (flange plus the configured offset)."""
+        pose = list(kin.matrix_to_pose(self._flange))
+        for i in range(3):
+            pose[i] += float(self.tcp_offset[i])
+        return tuple(pose)
+
+    def outputs(self, now: float, execution_ms: float) -> dict[str, Value]:
+        """Every named RTDE output this simulator reports (registers looked up separately)."""
+        st = self.state
+        q = tuple(float(v) for v in st.q)
+        qd = tuple(float(v) for v in st.qd)
+        qdd = tuple(float(v) for v in st.qdd)
+        target_q = tuple(float(v) for v in (st.target_q if st.mode == "servo" else st.q))
+        flange = kin.matrix_to_pose(self._flange)
+        tcp = self.tcp_pose()
+        tcp_speed = tuple(float(v) for v in self._tcp_speed)
+        zeros6 = (0.0,) * 6
+        running = st.runtime_state == RUNTIME_PLAYING
+        protective = st.safety_mode == SAFETY_PROTECTIVE_STOP
+        safety_bits = (1 << 2) | (1 << 10) if protective else 1
+        currents = tuple(0.3 + 0.05 * abs(v) for v in qd)
+        values: dict[str, Value] = {
+            "timestamp": now,
+            "target_q": target_q,
+            "target_qd": qd,
+            "target_qdd": qdd,
+            "target_current": currents,
+            "target_moment": zeros6,
+            "actual_q": q,
+            "actual_qd": qd,
+            "actual_current": currents,
+            "joint_control_output": zeros6,
+            "actual_TCP_pose": tcp,
+            "actual_TCP_speed": tcp_speed,
+            "actual_TCP_force": zeros6,
+            "target_TCP_pose": flange,
+            "target_TCP_speed": tcp_speed,
+            "actual_digital_input_bits": 0,
+            "joint_temperatures": (31.0, 31.5, 32.0, 33.0, 33.5, 34.0),
+            "actual_execution_time": execution_ms,
+            "robot_mode": ROBOT_MODE_RUNNING,
+            "joint_mode": (JOINT_RUNNING_MODE,) * 6,
+            "safety_mode": st.safety_mode,
+            "safety_status": st.safety_mode,
+            "actual_tool_accelerometer": (0.0, 0.0, -9.81),
+            "speed_scaling": st.speed_slider,
+            "speed_scaling_combined": st.speed_slider,
+            "target_speed_fraction": st.speed_slider,
+            "actual_momentum": 0.0,
+            "actual_main_voltage": 48.0,
+            "actual_robot_voltage": 48.0,
+            "actual_robot_current": 0.8,
+            "actual_joint_voltage": (47.8,) * 6,
+            "actual_digital_output_bits": (st.std_do & 0xFF)
+            | ((st.conf_do & 0xFF) << 8)
+            | ((st.tool_do & 0x3) << 16),
+            "runtime_state": st.runtime_state,
+            "standard_analog_input0": 0.0,
+            "standard_analog_input1": 0.0,
+            "standard_analog_output0": st.analog_out[0],
+            "standard_analog_output1": st.analog_out[1],
+            "robot_status_bits": 1 | (2 if running else 0),
+            "safety_status_bits": safety_bits,
+            "ft_raw_wrench": zeros6,
+            "payload": 0.0,
+            "payload_cog": (0.0, 0.0, 0.0),
+            "payload_inertia": zeros6,
+            "actual_current_as_torque": zeros6,
+            "tcp_offset": zeros6,
+            "io_current": 0.0,
+            "tool_mode": 0,
+            "tool_output_voltage": 24,
+            "tool_output_current": 0.0,
+            "tool_temperature": 30.0,
+            "tool_output_mode": 0,
+            "tool_digital_output0_mode": 1,
+            "tool_digital_output1_mode": 1,
+            "tool_analog_input0": 0.0,
+            "tool_analog_input1": 0.0,
+            "tool_analog_input_types": 0,
+            "analog_io_types": 0,
+            "output_bit_registers0_to_31": 0,
+            "output_bit_registers32_to_63": 0,
+            "input_bit_registers0_to_31": 0,
+            "input_bit_registers32_to_63": 0,
+            "script_control_line": 0,
+            "euromap67_input_bits": 0,
+            "euromap67_output_bits": 0,
+            "elbow_position": (0.0, 0.0, 0.0),
+            "elbow_velocity": (0.0, 0.0, 0.0),
+            "actual_current_window": zeros6,
+            "tcp_force_scalar": 0.0,
+            "tcp_force_scalar_window": zeros6,
+        }
+        return values
+
+    def register_value(self, name: str) -> Value:
+        """Value of a register output (``output_int_register_N`` and friends)."""
+        if name.startswith("output_int_register_"):
+            return self.int_out.get(int(name[20:]), 0)
+        if name.startswith("output_double_register_"):
+            return self.double_out.get(int(name[23:]), 0.0)
+        if name.startswith("input_int_register_"):
+            return self.int_in.get(int(name[19:]), 0)
+        if name.startswith("input_double_register_"):
+            return self.double_in.get(int(name[22:]), 0.0)
+        if name.startswith(("output_bit_register_", "input_bit_register_")):
+            return False
+        raise KeyError(name)
