@@ -681,6 +681,14 @@ class Recorder:
             self._final = self.stats()
             return self._final
 
+    def __enter__(self) -> Recorder:
+        """``with Recorder(path) as rec:`` starts it and closes it on the way out."""
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     # -- writer thread -----------------------------------------------------------------------
 
     def _run(self) -> None:

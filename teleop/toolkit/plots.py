@@ -8,7 +8,6 @@ display needed).
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +28,11 @@ class PlotsUnavailableError(TeleopError):
 
 def plots_available() -> bool:
     """True when matplotlib can be imported."""
-    return importlib.util.find_spec("matplotlib") is not None
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def require_matplotlib() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -356,14 +357,20 @@ def test_unreadable_recordings_raise_and_cli_fails(
     assert len(err) == 1 and err[0].startswith("teleop analyze: error: ") and message in err[0]
 
 
-@pytest.mark.skipif(plots_available(), reason="matplotlib is installed")
 def test_plots_without_matplotlib_fail_clearly(
-    synthetic: tuple[Path, Truth, Report], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    synthetic: tuple[Path, Truth, Report],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """--plots without matplotlib exits 1 and says how to install it."""
+    """--plots without matplotlib exits 1 before reading, saying how to install it."""
     path, _, _ = synthetic
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # what an absent package looks like
+    assert not plots_available()
     assert main([str(path), "--plots", str(tmp_path / "p")]) == 1
-    assert "matplotlib" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert err.startswith("teleop analyze: error: plots need matplotlib") and "pip install" in err
+    assert not (tmp_path / "p").exists()
 
 
 @pytest.mark.skipif(not plots_available(), reason="matplotlib (extra 'plots') is not installed")

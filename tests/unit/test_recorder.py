@@ -222,6 +222,15 @@ def test_close_is_idempotent_and_later_records_drop(tmp_path: Path) -> None:
         rec.start()
 
 
+def test_context_manager_starts_and_closes(tmp_path: Path) -> None:
+    """``with Recorder(path)`` yields a started recorder and leaves a complete file."""
+    path = tmp_path / "cm.mcap"
+    with Recorder(path) as rec:
+        rec.record("/stats", {"a": 1})
+    assert rec.close().written >= 1
+    assert load_session(path).complete
+
+
 def test_start_reports_unwritable_path(tmp_path: Path) -> None:
     """A path that cannot be created raises RecordingError naming it."""
     blocker = tmp_path / "file"
