@@ -567,6 +567,12 @@ def backoff_delays(
     random fraction in ``[0, jitter)`` so that clients do not reconnect in lockstep. Endless."""
     if not (initial > 0 and factor >= 1 and cap >= initial and 0 <= jitter < 1):
         raise ValueError("need initial > 0, factor >= 1, cap >= initial, 0 <= jitter < 1")
+    return _delays(initial, factor, cap, rng, jitter)
+
+
+def _delays(
+    initial: float, factor: float, cap: float, rng: random.Random, jitter: float
+) -> Iterator[float]:
     base = initial
     while True:
         yield base * (1.0 - jitter * rng.random())

@@ -3,7 +3,7 @@
 It plays a scripted motion (:mod:`teleop.sim.motions`) or replays a recording, at a fixed rate
 scheduled on absolute times (``start + k / rate``: the rate does not drift; a tick is sent
 within the event loop's timer resolution, ~1 ms, after its due time; if the loop falls more
-than 5 ticks behind, the missed ticks are skipped as a real sensor would).
+than 5 ticks and 20 ms behind, the missed ticks are skipped, as a real sensor would skip them).
 
 Per connection: the header first (legacy ``{"serviceVersion":"2.3.1+33747","version":N}``,
 bridge ``{"version":6}``), then one device event, then frames. Paths: the legacy style accepts
@@ -61,6 +61,7 @@ _SERVICE_EPOCH_US: Final = 5_184_170_855  # the service clock's value when the s
 _FLUSH_INTERVAL_NS: Final = 500_000_000
 _MAX_CLIENT_MESSAGES: Final = 1000
 _MAX_BEHIND_TICKS: Final = 5
+_MAX_BEHIND_NS: Final = 20_000_000
 _VERSION_PATH: Final = re.compile(r"^/v(\d+)\.json$")
 
 HeaderStyle = Literal["legacy", "bridge"]
@@ -377,7 +378,7 @@ class TrackingSimulator:
             due = start_ns + tick * period_ns
             await self._sleep_until(due)
             behind = time.monotonic_ns() - due
-            if behind > _MAX_BEHIND_TICKS * period_ns:
+            if behind > max(_MAX_BEHIND_TICKS * period_ns, _MAX_BEHIND_NS):
                 tick += behind // period_ns
                 due = start_ns + tick * period_ns
             tick += 1

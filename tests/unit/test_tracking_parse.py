@@ -498,3 +498,26 @@ def test_corrupted_hand_field_never_yields_an_invalid_hand(field: str, value: An
     assert parsed.type in ("left", "right")
     assert all(abs(c) <= 1000 for c in parsed.palm_position)
     assert 0.0 <= parsed.grab_strength <= 1.0 and 0.0 <= parsed.confidence <= 1.0
+
+
+def test_client_refuses_bad_settings_at_construction() -> None:
+    """Bad backoff settings, a bad URL or a client message over the bridge's 32-byte buffer are
+    refused when the client is built, not later while reconnecting."""
+    from websockets.exceptions import InvalidURI
+
+    from teleop.tracking import TrackingClient
+
+    with pytest.raises(ValueError):
+        TrackingClient(backoff_initial_s=0.0)
+    with pytest.raises(ValueError):
+        TrackingClient(backoff_initial_s=3.0, backoff_max_s=2.0)
+    with pytest.raises(InvalidURI):
+        TrackingClient("http://127.0.0.1:6437/v6.json")
+    with pytest.raises(ValueError, match="32-byte"):
+        TrackingClient(client_messages=[{"optimizeScreentop": True, "padding": "xxxxxxxxxx"}])
+    client = TrackingClient()
+    assert client.client_messages == (
+        '{"background":true}',
+        '{"focused":true}',
+        '{"enableGestures":false}',
+    )
