@@ -82,6 +82,7 @@ class ArmWriter:
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stopping = threading.Event()
+        self._recover = threading.Event()
         self._target: Target | None = None
         self._target_seq = 0
         self._action: ArmAction = "hold"
@@ -108,6 +109,11 @@ class ArmWriter:
             self._action = action
         if changed:
             self._wake.set()
+
+    def request_recover(self) -> None:
+        """After an operator reset: have the writer thread unlock and restart the controller."""
+        self._recover.set()
+        self._wake.set()
 
     def clear_target(self) -> None:
         """Forget the target: the arm is commanded nothing until a new one is set."""
@@ -175,14 +181,23 @@ class ArmWriter:
             self.connected = False
 
     def _final_stop(self) -> None:
-        """On shutdown: decelerate unless a protective stop is already wanted."""
+        """On shutdown: decelerate an arm that was still being streamed to."""
+        if self._action not in ("stream", "hold"):
+            return  # already servo-stopped or protectively stopped
         try:
-            if self._action == "protective_stop":
-                self.driver.trigger_protective_stop()
-            else:
-                self.driver.servo_stop()
+            self.driver.servo_stop()
         except ArmError as exc:
             self._log.warning("stop on shutdown failed", error=str(exc))
+
+    def _run_recover(self) -> None:
+        try:
+            self.driver.recover()
+        except ArmConnectionError:
+            raise
+        except ArmError as exc:
+            self._log.error("recovery failed", error=str(exc))
+        else:
+            self._log.info("controller recovered")
 
     def _servo_loop(self) -> None:
         period_ns = int(self.period_s * 1e9)
@@ -197,6 +212,12 @@ class ArmWriter:
                 action = self._action
                 target = self._target
                 seq = self._target_seq
+            if self._recover.is_set():
+                self._recover.clear()
+                self._run_recover()
+                stop_sent = None
+                servoing = False
+                deadline = time.monotonic_ns()
             now = time.monotonic_ns()
             scheduled = now >= deadline
             if scheduled:

@@ -1,0 +1,1 @@
+"""Benchmarks of the performance budget (../shared/DESIGN.md). Run: python -m bench [--quick]."""

@@ -1,0 +1,171 @@
+"""The synchronous heart of the pipeline: one tracking frame in, per-arm decisions out.
+
+`Engine` strings the pure stages together: hand assignment, gesture classification, the
+watchdog, the per-arm mapping (filter, calibration, workspace, motion limits) and the grip
+detector. It never does I/O and never reads the clock: the async service (`teleop.service`)
+and the offline replay (`teleop.replay`) feed it frames with ``now`` and act on what it returns.
+
+Rules that keep a command from jumping:
+- a target is produced only while the watchdog accepts targets for that arm (RUN);
+- every return to RUN, every new hand id and the first frame after start re-engage the mapping
+  from where the arm is (its last commanded target while it kept streaming, otherwise the
+  actual TCP pose from telemetry); without a known arm pose no target is produced;
+- the mapping applies speed and acceleration limits last.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from teleop.arms.base import Telemetry
+from teleop.calibration import Similarity
+from teleop.frames import ARM_NAMES, ArmName, Frame, Pose
+from teleop.gestures import GestureClassifier, GestureEvent
+from teleop.grip import GripDetector
+from teleop.mapping import ArmMapping, MappedTarget
+from teleop.tracking import HandAssigner
+from teleop.watchdog import ArmAction, CommandResult, Transition, Watchdog
+
+Reachable = Callable[[Pose], bool]
+
+
+@dataclass
+class EngineOutput:
+    """What one frame (or tick) decided."""
+
+    targets: dict[ArmName, MappedTarget] = field(default_factory=dict)
+    grips: dict[ArmName, str] = field(default_factory=dict)
+    transitions: list[Transition] = field(default_factory=list)
+    gesture: GestureEvent | None = None
+
+
+class Engine:
+    """Frames and robot state in; targets, grip commands and safety transitions out."""
+
+    def __init__(
+        self,
+        *,
+        mappings: dict[ArmName, ArmMapping],
+        grips: dict[ArmName, GripDetector],
+        gestures: GestureClassifier,
+        watchdog: Watchdog,
+        assigner: HandAssigner,
+    ) -> None:
+        self.mappings = mappings
+        self.grips = grips
+        self.gestures = gestures
+        self.watchdog = watchdog
+        self.assigner = assigner
+        self.telemetry: dict[ArmName, Telemetry | None] = {arm: None for arm in ARM_NAMES}
+        self.last_target: dict[ArmName, Pose | None] = {arm: None for arm in ARM_NAMES}
+        # True while the arm has kept streaming its last target since it was commanded.
+        self._streaming: dict[ArmName, bool] = {arm: False for arm in ARM_NAMES}
+        self._engaged: dict[ArmName, bool] = {arm: False for arm in ARM_NAMES}
+
+    # -- inputs ----------------------------------------------------------------------------
+
+    def on_frame(self, frame: Frame, now: float) -> EngineOutput:
+        """Process one validated frame at ``now`` (monotonic seconds)."""
+        out = EngineOutput()
+        gesture = self.gestures.update(frame, now)
+        if gesture is not None:
+            out.gesture = gesture
+            out.transitions += self.watchdog.on_gesture(gesture, now)
+        out.transitions += self.watchdog.on_frame(frame, now)
+        self._after_transitions(out.transitions)
+        assigned = self.assigner.assign(frame, now)
+        device_t_s = frame.timestamp_us / 1e6
+        for arm in ARM_NAMES:
+            if self.watchdog.take_reanchor(arm):
+                self._engaged[arm] = False
+            if not self.watchdog.accepts_targets(arm):
+                continue
+            slot = assigned.get(arm)
+            if slot is None:
+                continue
+            if slot.new_id:
+                self._engaged[arm] = False
+            if not self._engaged[arm] and not self._engage(arm):
+                continue
+            mapped = self.mappings[arm].step(slot.hand, device_t_s, now)
+            if mapped is None:
+                continue
+            out.targets[arm] = mapped
+            self.last_target[arm] = mapped.pose
+            self._streaming[arm] = True
+            out.transitions += self.watchdog.on_clamp(arm, mapped.pinned_since, now)
+            command = self.grips[arm].update(slot.hand.grab_strength, slot.hand.confidence, now)
+            if command is not None:
+                out.grips[arm] = command
+        self._after_transitions(out.transitions)
+        return out
+
+    def tick(self, now: float) -> list[Transition]:
+        """Advance the watchdog's timers."""
+        transitions = self.watchdog.tick(now)
+        self._after_transitions(transitions)
+        return transitions
+
+    def on_telemetry(self, arm: ArmName, telemetry: Telemetry, now: float) -> list[Transition]:
+        """Record the arm's state and feed its safety mode to the watchdog."""
+        self.telemetry[arm] = telemetry
+        transitions = self.watchdog.on_robot_safety(arm, telemetry.safety_mode, now)
+        self._after_transitions(transitions)
+        return transitions
+
+    def on_arm_link(self, arm: ArmName, up: bool, now: float) -> list[Transition]:
+        """An arm's RTDE link came up or went down."""
+        self._streaming[arm] = False
+        self._engaged[arm] = False
+        if not up:
+            self.telemetry[arm] = None  # its pose is unknown until it reports again
+        transitions = self.watchdog.on_arm_link(arm, up, now)
+        self._after_transitions(transitions)
+        return transitions
+
+    def on_tracking_link(self, up: bool, now: float) -> list[Transition]:
+        """The tracking service link came up or went down."""
+        transitions = self.watchdog.on_tracking_link(up, now)
+        self._after_transitions(transitions)
+        return transitions
+
+    def on_operator(self, command: str, now: float) -> CommandResult:
+        """An operator command from the control channel."""
+        result = self.watchdog.on_operator(command, now)
+        self._after_transitions(list(result.transitions))
+        return result
+
+    def on_fault(self, cause: str, now: float) -> list[Transition]:
+        """A stage failed: the watchdog latches a terminal stop."""
+        transitions = self.watchdog.on_fault(cause, now)
+        self._after_transitions(transitions)
+        return transitions
+
+    # -- outputs ---------------------------------------------------------------------------
+
+    def action(self, arm: ArmName) -> ArmAction:
+        """What the arm's writer should do now."""
+        return self.watchdog.arm_action(arm)
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _after_transitions(self, transitions: list[Transition]) -> None:
+        for transition in transitions:
+            if self.watchdog.arm_action(transition.arm) in ("servo_stop", "protective_stop"):
+                self._streaming[transition.arm] = False
+                self._engaged[transition.arm] = False
+
+    def _engage(self, arm: ArmName) -> bool:
+        """Anchor the arm's mapping at where the arm is; False when that is not known."""
+        pose: Pose | None = None
+        if self._streaming[arm]:
+            pose = self.last_target[arm]
+        if pose is None:
+            telemetry = self.telemetry[arm]
+            if telemetry is None:
+                return False
+            pose = telemetry.tcp_pose
+        self.mappings[arm].engage(pose)
+        self._engaged[arm] = True
+        return True

@@ -1,0 +1,82 @@
+"""Build the pure pipeline (`Engine`) from the settings: one place that maps settings to params."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from teleop import kinematics
+from teleop.calibration import Similarity
+from teleop.engine import Engine
+from teleop.frames import ARM_NAMES, ArmName, Pose
+from teleop.gestures import GestureClassifier, GestureParams
+from teleop.grip import GripDetector
+from teleop.mapping import ArmMapping, MappingParams, MotionLimits, Workspace
+from teleop.settings import Settings, WorkspaceSettings
+from teleop.tracking import HandAssigner
+from teleop.watchdog import Watchdog, WatchdogParams
+
+
+def workspace_from_settings(ws: WorkspaceSettings) -> Workspace:
+    """The mapping's workspace for one arm."""
+    return Workspace(
+        box_min=np.asarray(ws.box_min, dtype=float),
+        box_max=np.asarray(ws.box_max, dtype=float),
+        reach_center=np.asarray(ws.reach_center, dtype=float),
+        reach_radius=ws.reach_radius,
+    )
+
+
+def mapping_params(settings: Settings, arm: ArmName) -> MappingParams:
+    """The mapping parameters of one arm."""
+    m = settings.mapping
+    filter_params: dict[str, float] = (
+        {"min_cutoff": m.one_euro.min_cutoff_hz, "beta": m.one_euro.beta,
+         "d_cutoff": m.one_euro.d_cutoff_hz}
+        if m.filter == "one_euro"
+        else {"window": m.moving_average_window} if m.filter == "moving_average" else {}
+    )
+    return MappingParams(
+        mode=m.mode,
+        gain=m.gain,
+        orientation=m.orientation,
+        orientation_limit_rad=m.max_orientation_rad,
+        workspace=workspace_from_settings(getattr(m, f"workspace_{arm}")),
+        limits=MotionLimits(
+            max_linear_speed=m.max_linear_speed,
+            max_linear_accel=m.max_linear_accel,
+            max_angular_speed=m.max_angular_speed,
+            max_angular_accel=m.max_angular_accel,
+        ),
+        filter_kind=m.filter,
+        filter_params=filter_params,
+    )
+
+
+def _reachable(pose: Pose) -> bool:
+    return kinematics.reachable(pose, kinematics.HOME_Q)
+
+
+def build_engine(
+    settings: Settings, calibrations: dict[ArmName, Similarity | None]
+) -> Engine:
+    """The engine with every stage configured from ``settings``."""
+    s = settings.safety
+    return Engine(
+        mappings={
+            arm: ArmMapping(mapping_params(settings, arm), similarity=calibrations.get(arm),
+                            reachable=_reachable)
+            for arm in ARM_NAMES
+        },
+        grips={
+            arm: GripDetector(close_at=s.grab_close_at, open_at=s.grab_open_at,
+                              min_confidence=s.min_confidence)
+            for arm in ARM_NAMES
+        },
+        gestures=GestureClassifier(GestureParams(
+            halt_hold_s=s.halt_hold_s, resume_hold_s=s.resume_hold_s,
+            still_speed_mm_s=s.still_speed_mm_s, min_confidence=s.min_confidence)),
+        watchdog=Watchdog(WatchdogParams(
+            occlusion_timeout_s=s.occlusion_timeout_s, clamp_timeout_s=s.clamp_timeout_s,
+            freeze_scope=s.freeze_scope, min_confidence=s.min_confidence)),
+        assigner=HandAssigner(),
+    )

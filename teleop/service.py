@@ -1,0 +1,538 @@
+"""The daemon: one asyncio loop wiring tracking, the engine, the watchdog and both arm writers.
+
+Tasks (one TaskGroup, each named; none ends except by cancellation or a fault):
+
+- ``tracking``: the WebSocket client; puts validated frames into the intake queue
+  (`LatestQueue`, size 4, newest wins, drops counted). Never exits except by cancellation.
+- ``mapping``: takes frames from the queue, runs `Engine.on_frame` with ``loop.time()`` and
+  hands targets to the writers (each writer keeps only the newest target).
+- ``watchdog``: ticks the watchdog's timers every 5 ms on the loop clock.
+- ``metrics``: one summary log line every ``logging.metrics_interval_s``.
+
+Each arm's `ArmWriter` runs its servo loop in its own single-thread executor; grippers run in
+their own executors so a slow gripper never delays a set-point.
+
+Stop order (first SIGINT/SIGTERM, or `Service.request_stop`): stop intake (cancel the tasks)
+-> stop the arms (servoStop) -> wait for the writer threads (calls in flight) -> disconnect ->
+close the control socket -> flush the recording. A second SIGINT forces an immediate exit (130)
+after telling both writers to stop; the robot-side watchdog then ends the program within 1/f.
+A fault in any task stops both arms first and makes `run` return 1.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import datetime as dt
+import os
+import signal
+import time
+from collections import deque
+from collections.abc import Callable, Coroutine
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from teleop import kinematics
+from teleop.arms.base import ArmDriver, Gripper, SetpointSent, Target, Telemetry
+from teleop.arms.simulated import SimulatedArm
+from teleop.arms.writer import ArmWriter
+from teleop.calibration import Similarity, load_calibration
+from teleop.control import ControlServer, default_socket_path
+from teleop.engine import Engine, EngineOutput
+from teleop.errors import CalibrationError, TeleopError
+from teleop.frames import ARM_NAMES, ArmName, Frame
+from teleop.logs import get_logger
+from teleop.pipeline import build_engine
+from teleop.queues import LatestQueue
+from teleop.recorder import Recorder
+from teleop.settings import ArmSettings, Settings, settings_to_toml
+from teleop.tracking import FrameLimits, TrackingClient, TrackingStats
+from teleop.watchdog import Transition
+
+log = get_logger("teleop.service")
+
+
+def build_driver(arm: ArmName, settings: ArmSettings) -> ArmDriver:
+    """The driver named by ``arms.<arm>.backend``."""
+    if settings.backend == "sim":
+        return SimulatedArm(arm, home=kinematics.HOME_POSE)
+    from teleop.arms.ur import URDriver
+
+    return URDriver(
+        arm,
+        settings.host,
+        frequency=settings.servo_rate_hz,
+        lookahead=settings.lookahead_s,
+        gain=settings.servo_gain,
+        watchdog_min_hz=settings.watchdog_min_hz,
+        stale_after_s=settings.telemetry_stale_s,
+    )
+
+
+def build_gripper(settings: ArmSettings) -> Gripper | None:
+    """The gripper named by ``arms.<arm>.gripper`` (None for "none" or the sim backend)."""
+    if settings.gripper == "none" or settings.backend == "sim":
+        return None
+    from teleop.arms.grippers import RobotiqGripper, ToolDigitalOutputGripper
+
+    if settings.gripper == "robotiq":
+        return RobotiqGripper(settings.host, speed=settings.gripper_speed,
+                              force=settings.gripper_force)
+    return ToolDigitalOutputGripper(settings.host)
+
+
+def load_calibrations(settings: Settings) -> dict[ArmName, Similarity | None]:
+    """Each arm's saved calibration, or None when there is none (relative mode needs none)."""
+    result: dict[ArmName, Similarity | None] = {}
+    directory = Path(settings.mapping.calibration_dir)
+    for arm in ARM_NAMES:
+        path = directory / f"{arm}.json"
+        result[arm] = load_calibration(path, arm) if path.exists() else None
+    if settings.mapping.mode == "absolute":
+        missing = [arm for arm, cal in result.items() if cal is None]
+        if missing:
+            raise CalibrationError(
+                f"mapping.mode = 'absolute' needs a calibration for {', '.join(missing)} in "
+                f"{directory}/ (run `teleop calibrate --arm both`)"
+            )
+    return result
+
+
+def tracking_stats(stats: TrackingStats) -> dict[str, Any]:
+    """The tracking client's counters as a JSON-able dict."""
+    return {
+        "frames": stats.frames, "invalid": dict(stats.invalid), "invalid_total": stats.invalid_total,
+        "dropped_hands": dict(stats.dropped_hands), "connects": stats.connects,
+        "reconnects": stats.reconnects, "oversized": stats.oversized,
+        "header_version": stats.header_version,
+    }
+
+
+def _percentile(values: deque[float] | list[float], q: float) -> float | None:
+    if not values:
+        return None
+    return float(np.percentile(np.fromiter(values, dtype=float), q))
+
+
+@dataclass
+class ServiceMetrics:
+    """Figures the service keeps for its summaries and for the demo report."""
+
+    frames: int = 0
+    setpoints: dict[str, int] = field(default_factory=lambda: {a: 0 for a in ARM_NAMES})
+    latency_ms: dict[str, deque[float]] = field(
+        default_factory=lambda: {a: deque(maxlen=100_000) for a in ARM_NAMES}
+    )
+    skew_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
+    transitions: int = 0
+    grip_commands: int = 0
+
+
+class Service:
+    """The teleoperation daemon. Build with settings, run with ``await run()``."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        *,
+        drivers: dict[ArmName, ArmDriver] | None = None,
+        grippers: dict[ArmName, Gripper | None] | None = None,
+        session_path: Path | None = None,
+        control_path: str | None = None,
+        install_signal_handlers: bool = True,
+    ) -> None:
+        self.settings = settings
+        self.calibrations = load_calibrations(settings)
+        self.engine: Engine = build_engine(settings, self.calibrations)
+        self._drivers = drivers or {arm: build_driver(arm, getattr(settings.arms, arm))
+                                    for arm in ARM_NAMES}
+        self._grippers = grippers if grippers is not None else {
+            arm: build_gripper(getattr(settings.arms, arm)) for arm in ARM_NAMES
+        }
+        self.metrics = ServiceMetrics()
+        self.intake: LatestQueue[Frame] = LatestQueue(maxsize=4)
+        self.writers: dict[ArmName, ArmWriter] = {}
+        self.tracking = TrackingClient(
+            settings.tracking.url,
+            limits=FrameLimits(max_abs_position_mm=settings.tracking.max_position_mm,
+                               max_message_bytes=settings.tracking.max_message_bytes),
+            max_message_bytes=settings.tracking.max_message_bytes,
+            backoff_initial_s=settings.tracking.backoff_initial_s,
+            backoff_max_s=settings.tracking.backoff_max_s,
+            backoff_factor=settings.tracking.backoff_factor,
+            open_timeout_s=settings.tracking.open_timeout_s,
+        )
+        self.session_path = session_path
+        if self.session_path is None and settings.recording.enabled:
+            stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+            self.session_path = Path(settings.recording.directory) / f"session-{stamp}.mcap"
+        self.recorder: Recorder | None = None
+        self.control_path = control_path or settings.control.socket or default_socket_path()
+        self._install_signals = install_signal_handlers
+        self._stop = asyncio.Event()
+        self._stop_reason = ""
+        self._signals = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._grip_pools: dict[ArmName, concurrent.futures.ThreadPoolExecutor] = {}
+        self._pending_skew: dict[int, int] = {}
+        self.started = asyncio.Event()
+        self.exit_code: int | None = None
+
+    # -- public ----------------------------------------------------------------------------
+
+    def request_stop(self, reason: str = "requested") -> None:
+        """Start a graceful stop (idempotent)."""
+        if not self._stop.is_set():
+            self._stop_reason = reason
+            log.info("stop requested", reason=reason)
+            self._stop.set()
+
+    def status(self) -> dict[str, Any]:
+        """State, cause and per-arm figures (for `teleop status`)."""
+        status = self.engine.watchdog.status()
+        arms: dict[str, Any] = {}
+        for arm in ARM_NAMES:
+            writer = self.writers.get(arm)
+            lat = self.metrics.latency_ms[arm]
+            telemetry = self.engine.telemetry[arm]
+            arms[arm] = {
+                "connected": bool(writer and writer.connected),
+                "action": writer.action if writer else None,
+                "setpoints": self.metrics.setpoints[arm],
+                "latency_ms_p50": _percentile(lat, 50),
+                "latency_ms_p99": _percentile(lat, 99),
+                "tcp_pose": list(telemetry.tcp_pose) if telemetry else None,
+                "safety_mode": telemetry.safety_mode if telemetry else None,
+            }
+        status["arms_detail"] = arms
+        status["frames"] = self.metrics.frames
+        status["tracking"] = tracking_stats(self.tracking.stats)
+        return status
+
+    async def run(self) -> int:
+        """Run until stopped; 0 after a clean stop, 1 after a fault."""
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        if self._install_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, self._on_signal, sig)
+        fault: BaseException | None = None
+        control: ControlServer | None = None
+        try:
+            self._start_recorder()
+            self._start_writers(loop)
+            self._start_grippers()
+            control = ControlServer(self.control_path, self._on_control)
+            await control.start()
+            log.info("daemon started", control=self.control_path,
+                     session=str(self.session_path) if self.session_path else None,
+                     tracking=self.settings.tracking.url)
+            self.started.set()
+            async with asyncio.TaskGroup() as tg:
+                tasks = [
+                    tg.create_task(self._guard(self._tracking_task()), name="tracking"),
+                    tg.create_task(self._guard(self._mapping_task()), name="mapping"),
+                    tg.create_task(self._guard(self._watchdog_task()), name="watchdog"),
+                    tg.create_task(self._guard(self._metrics_task()), name="metrics"),
+                ]
+                await self._stop.wait()
+                log.info("stopping: intake")
+                for task in tasks:
+                    task.cancel()
+        except BaseException as exc:  # noqa: BLE001 - a fault anywhere: stop the arms first
+            fault = exc
+            self._halt_all_now()
+            if isinstance(exc, BaseExceptionGroup):
+                for sub in exc.exceptions:
+                    log.error("fault", error=repr(sub), exc_info=sub)
+            elif not isinstance(exc, asyncio.CancelledError | KeyboardInterrupt):
+                log.error("fault", error=repr(exc), exc_info=exc)
+        finally:
+            await self._shutdown(control)
+            if self._install_signals:
+                for sig in (signal.SIGINT, signal.SIGTERM):
+                    loop.remove_signal_handler(sig)
+        self.exit_code = 0 if fault is None else 1
+        log.info("daemon stopped", exit_code=self.exit_code, reason=self._stop_reason or "fault")
+        return self.exit_code
+
+    # -- start and stop ----------------------------------------------------------------------
+
+    def _start_recorder(self) -> None:
+        if self.session_path is None:
+            return
+        self.session_path.parent.mkdir(parents=True, exist_ok=True)
+        self.recorder = Recorder(self.session_path, metadata={"program": "teleop"})
+        self.recorder.start()
+        self.recorder.record("/settings", {"toml": settings_to_toml(self.settings)})
+        self.recorder.record(
+            "/calibration",
+            {arm: (cal.as_dict() if cal is not None else None)
+             for arm, cal in self.calibrations.items()},
+        )
+
+    def _start_writers(self, loop: asyncio.AbstractEventLoop) -> None:
+        for arm in ARM_NAMES:
+            arm_settings: ArmSettings = getattr(self.settings.arms, arm)
+            writer = ArmWriter(
+                arm,
+                self._drivers[arm],
+                rate_hz=arm_settings.servo_rate_hz,
+                loop=loop,
+                on_setpoint=self._on_setpoint,
+                on_telemetry=self._on_telemetry,
+                on_link=self._on_arm_link,
+                reconnect_initial_s=arm_settings.reconnect_initial_s,
+                reconnect_max_s=arm_settings.reconnect_max_s,
+            )
+            writer.set_action(self.engine.action(arm))
+            writer.start()
+            self.writers[arm] = writer
+
+    def _start_grippers(self) -> None:
+        for arm, gripper in self._grippers.items():
+            if gripper is None:
+                continue
+            pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"grip-{arm}")
+            self._grip_pools[arm] = pool
+            future = pool.submit(gripper.activate)
+            future.add_done_callback(
+                lambda f, arm=arm: f.exception() and log.warning(
+                    "gripper activation failed", arm=arm, error=str(f.exception()))
+            )
+
+    def _halt_all_now(self) -> None:
+        """Tell both writers to stop at once (thread-safe, non-blocking)."""
+        for writer in self.writers.values():
+            if writer.action != "protective_stop":
+                writer.set_action("servo_stop")
+
+    async def _shutdown(self, control: ControlServer | None) -> None:
+        log.info("stopping: arms")
+        self._halt_all_now()
+        await asyncio.gather(*(w.stop() for w in self.writers.values()))
+        log.info("stopping: grippers")
+        for arm, pool in self._grip_pools.items():
+            gripper = self._grippers.get(arm)
+            if gripper is not None:
+                pool.submit(gripper.disconnect)
+            pool.shutdown(wait=True, cancel_futures=True)
+        if control is not None:
+            await control.close()
+        if self.recorder is not None:
+            log.info("stopping: recording")
+            stats = await asyncio.to_thread(self.recorder.close)
+            log.info("recording closed", path=str(stats.path), written=stats.written,
+                     dropped=stats.dropped)
+
+    def _on_signal(self, sig: signal.Signals) -> None:
+        self._signals += 1
+        if self._signals == 1:
+            self.request_stop(sig.name)
+            return
+        if sig == signal.SIGINT:
+            log.warning("second SIGINT: forcing exit")
+            self._halt_all_now()
+            os._exit(130)
+
+    async def _guard(self, coro: Coroutine[Any, Any, None]) -> None:
+        """Run a stage; if it fails, stop both arms before the error propagates."""
+        try:
+            await coro
+        except asyncio.CancelledError:
+            raise
+        except BaseException as exc:
+            log.error("stage failed", error=repr(exc))
+            self._apply(self.engine.on_fault(repr(exc), self._now()))
+            self._halt_all_now()
+            raise
+
+    # -- tasks -----------------------------------------------------------------------------
+
+    async def _tracking_task(self) -> None:
+        await self.tracking.run(self._on_frame, self._on_tracking_link)
+
+    async def _mapping_task(self) -> None:
+        while True:
+            frame = await self.intake.get()
+            self._process(frame)
+
+    async def _watchdog_task(self) -> None:
+        while True:
+            await asyncio.sleep(0.005)
+            self._apply(self.engine.tick(self._now()))
+
+    async def _metrics_task(self) -> None:
+        interval = self.settings.logging.metrics_interval_s
+        last_frames = 0
+        last_t = time.monotonic()
+        while True:
+            await asyncio.sleep(interval)
+            now_t = time.monotonic()
+            rate = (self.metrics.frames - last_frames) / max(now_t - last_t, 1e-9)
+            last_frames, last_t = self.metrics.frames, now_t
+            lat = {a: _percentile(self.metrics.latency_ms[a], 99) for a in ARM_NAMES}
+            stats = self.tracking.stats
+            summary = {
+                "frame_rate_hz": round(rate, 1),
+                "frames": self.metrics.frames,
+                "intake_dropped": self.intake.dropped,
+                "invalid": stats.invalid_total,
+                "latency_ms_p99_left": lat["left"],
+                "latency_ms_p99_right": lat["right"],
+                "skew_ms_p99": _percentile(self.metrics.skew_ms, 99),
+                "setpoints": dict(self.metrics.setpoints),
+                "state": self.engine.watchdog.overall_state().value,
+            }
+            log.info("metrics", **summary)
+            if self.recorder is not None:
+                summary["recorder_dropped"] = self.recorder.dropped
+                self.recorder.record("/stats", summary)
+
+    # -- callbacks (all on the loop thread) --------------------------------------------------
+
+    def _now(self) -> float:
+        assert self._loop is not None
+        return self._loop.time()
+
+    def _on_frame(self, frame: Frame) -> None:
+        self.intake.put_nowait(frame)
+
+    def _process(self, frame: Frame) -> None:
+        self.metrics.frames += 1
+        now = self._now()
+        out = self.engine.on_frame(frame, now)
+        for arm, mapped in out.targets.items():
+            self.writers[arm].set_target(Target(mapped.pose, frame.id, frame.received_ns))
+        self._apply(out.transitions)
+        self._record_frame(frame, out)
+        for arm, command in out.grips.items():
+            self._grip(arm, command, frame.received_ns)
+
+    def _record_frame(self, frame: Frame, out: EngineOutput) -> None:
+        if self.recorder is None:
+            return
+        self.recorder.record("/hands", frame, frame.received_ns)
+        mapped_ns = time.monotonic_ns()
+        for arm, mapped in out.targets.items():
+            self.recorder.record(f"/{arm}/target", {
+                "frame_id": frame.id,
+                "frame_received_ns": frame.received_ns,
+                "mapped_ns": mapped_ns,
+                "pose": list(mapped.pose),
+                "hand_position": list(mapped.raw_position),
+                "clamped": mapped.clamped,
+            })
+
+    def _apply(self, transitions: list[Transition]) -> None:
+        """Push the watchdog's decision to the writers and log each change with its cause."""
+        for arm, writer in self.writers.items():
+            action = self.engine.action(arm)
+            if writer.action != action:
+                writer.set_action(action)
+        for t in transitions:
+            self.metrics.transitions += 1
+            log.info("safety transition", arm=t.arm, from_state=t.from_state.value,
+                     to_state=t.to_state.value, cause=t.cause)
+            if self.recorder is not None:
+                self.recorder.record("/safety", {
+                    "at_ns": time.monotonic_ns(), "arm": t.arm, "from": t.from_state.value,
+                    "to": t.to_state.value, "cause": t.cause})
+
+    def _on_setpoint(self, sent: SetpointSent) -> None:
+        arm = sent.arm
+        self.metrics.setpoints[arm] += 1
+        self.metrics.latency_ms[arm].append((sent.sent_ns - sent.frame_received_ns) / 1e6)
+        other = self._pending_skew.pop(sent.frame_id, None)
+        if other is not None:
+            self.metrics.skew_ms.append(abs(sent.sent_ns - other) / 1e6)
+        else:
+            self._pending_skew[sent.frame_id] = sent.sent_ns
+            if len(self._pending_skew) > 1000:
+                for key in list(self._pending_skew)[:500]:
+                    del self._pending_skew[key]
+        if self.recorder is not None:
+            self.recorder.record(f"/{arm}/setpoint", sent, sent.sent_ns)
+
+    def _on_telemetry(self, arm: str, telemetry: Telemetry) -> None:
+        name: ArmName = "left" if arm == "left" else "right"
+        self._apply(self.engine.on_telemetry(name, telemetry, self._now()))
+        if self.recorder is not None:
+            self.recorder.record(f"/{name}/telemetry", telemetry, telemetry.read_ns)
+
+    def _on_arm_link(self, arm: str, up: bool, reason: str) -> None:
+        name: ArmName = "left" if arm == "left" else "right"
+        log.info("arm link", arm=name, up=up, reason=reason)
+        self._apply(self.engine.on_arm_link(name, up, self._now()))
+
+    def _on_tracking_link(self, up: bool, reason: str) -> None:
+        log.info("tracking link", up=up, reason=reason)
+        if up:
+            self.engine.assigner.reset()  # a new connection may renumber hands
+        self._apply(self.engine.on_tracking_link(up, self._now()))
+
+    def _grip(self, arm: ArmName, command: str, gesture_ns: int) -> None:
+        gripper = self._grippers.get(arm)
+        pool = self._grip_pools.get(arm)
+        self.metrics.grip_commands += 1
+        if gripper is None or pool is None:
+            if self.recorder is not None:
+                self.recorder.record(f"/{arm}/gripper", {
+                    "command": command, "gesture_ns": gesture_ns, "sent_ns": time.monotonic_ns(),
+                    "done_ns": None, "object_detected": None, "ok": False})
+            return
+        action: Callable[[], None] = gripper.close if command == "close" else gripper.open
+        sent_ns = time.monotonic_ns()
+
+        def run() -> dict[str, Any]:
+            ok = True
+            detected: bool | None = None
+            try:
+                action()
+                detected = gripper.object_detected() if command == "close" else None
+            except TeleopError as exc:
+                ok = False
+                log.warning("gripper command failed", arm=arm, command=command, error=str(exc))
+            return {"command": command, "gesture_ns": gesture_ns, "sent_ns": sent_ns,
+                    "done_ns": time.monotonic_ns(), "object_detected": detected, "ok": ok}
+
+        future = pool.submit(run)
+        if self.recorder is not None:
+            recorder = self.recorder
+            future.add_done_callback(
+                lambda f: recorder.record(f"/{arm}/gripper", f.result()) if not f.exception()
+                else None)
+
+    async def _on_control(self, command: str) -> dict[str, Any]:
+        if command == "status":
+            return {"ok": True, **self.status()}
+        result = self.engine.on_operator(command, self._now())
+        self._apply(list(result.transitions))
+        if result.accepted and command == "reset":
+            for writer in self.writers.values():
+                writer.request_recover()
+        return {"ok": result.accepted, "message": result.reason,
+                "state": self.engine.watchdog.overall_state().value}
+
+
+def run_service(settings: Settings, **kwargs: Any) -> int:
+    """Build the loop (uvloop when configured and installed) and run the daemon in it."""
+    runner = _make_runner(settings)
+    with runner:
+        service = Service(settings, **kwargs)
+        return runner.run(service.run())
+
+
+def _make_runner(settings: Settings) -> asyncio.Runner:
+    if settings.loop.uvloop:
+        try:
+            import uvloop
+
+            return asyncio.Runner(loop_factory=uvloop.new_event_loop)
+        except ImportError:
+            log.info("uvloop not installed: using the asyncio event loop")
+    return asyncio.Runner()
+

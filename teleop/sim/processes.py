@@ -1,0 +1,117 @@
+"""Start simulators as child processes and wait until they are ready.
+
+Each simulator prints one JSON line ``{"event": "ready", ...}`` on stdout once it listens.
+`SimProcess` waits for it (bounded), and stops the child with SIGTERM (then SIGKILL) on exit.
+Used by `teleop demo`, the benchmarks and the integration tests.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+
+class SimProcess:
+    """A simulator child process; use as a context manager."""
+
+    def __init__(
+        self,
+        args: list[str],
+        *,
+        ready_timeout_s: float = 15.0,
+        stderr_path: Path | None = None,
+        name: str = "sim",
+    ) -> None:
+        self.args = args
+        self.name = name
+        self.ready_timeout_s = ready_timeout_s
+        self.stderr_path = stderr_path
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.ready: dict[str, Any] = {}
+
+    def start(self) -> SimProcess:
+        stderr = open(self.stderr_path, "ab") if self.stderr_path else subprocess.DEVNULL  # noqa: SIM115
+        env = dict(os.environ)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "teleop", "sim", *self.args],
+            stdout=subprocess.PIPE,
+            stderr=stderr,
+            env=env,
+        )
+        if stderr is not subprocess.DEVNULL:
+            stderr.close()  # type: ignore[union-attr]
+        self.ready = self._wait_ready()
+        return self
+
+    def _wait_ready(self) -> dict[str, Any]:
+        assert self.proc is not None and self.proc.stdout is not None
+        deadline = time.monotonic() + self.ready_timeout_s
+        buffer = b""
+        fd = self.proc.stdout.fileno()
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(
+                    f"{self.name} simulator exited with {self.proc.returncode} "
+                    f"before it was ready (args: {' '.join(self.args)})"
+                )
+            readable, _, _ = select.select([fd], [], [], 0.1)
+            if not readable:
+                continue
+            chunk = os.read(fd, 4096)
+            buffer += chunk
+            while b"\n" in buffer:
+                line, buffer = buffer.split(b"\n", 1)
+                try:
+                    message = json.loads(line)
+                except ValueError:
+                    continue
+                if isinstance(message, dict) and message.get("event") == "ready":
+                    return message
+        self.stop()
+        raise TimeoutError(f"{self.name} simulator not ready within {self.ready_timeout_s} s")
+
+    @property
+    def pid(self) -> int:
+        assert self.proc is not None
+        return self.proc.pid
+
+    def kill(self) -> None:
+        """SIGKILL the child (fault injection)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+
+    def stop(self, timeout_s: float = 5.0) -> int | None:
+        """SIGTERM, wait, then SIGKILL; returns the exit code."""
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        return self.proc.returncode
+
+    def __enter__(self) -> SimProcess:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
