@@ -58,7 +58,8 @@ def time_fit_us(n: int, *, repeats: int, number: int) -> float:
 
 
 def run(quick: bool) -> list[dict[str, object]]:
-    """One row per N: ``{"name", "value" (us), "unit", "goal", "ok"}``."""
+    """One row per N: ``{"name", "value" (us), "unit", "goal", "ok"}`` (``ok`` None for
+    N > 10, which has no goal)."""
     repeats, number = (15, 200) if quick else (101, 500)
     rows: list[dict[str, object]] = []
     for n in SIZES:
@@ -69,8 +70,8 @@ def run(quick: bool) -> list[dict[str, object]]:
                 "name": f"calibration solve N={n}",
                 "value": round(value, 2),
                 "unit": "µs",
-                "goal": f"<= {GOAL_US:g} µs" if has_goal else "n/a (N > 10)",
-                "ok": (value <= GOAL_US) if has_goal else True,
+                "goal": f"<= {GOAL_US:g} µs" if has_goal else "",
+                "ok": (value <= GOAL_US) if has_goal else None,
             }
         )
     return rows
@@ -81,9 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
     rows = run(quick="--quick" in args)
     for row in rows:
-        mark = "ok " if row["ok"] else "MISS"
-        print(f"{mark} {row['name']:<28} {row['value']:>8} {row['unit']:<3} goal {row['goal']}")
-    return 0 if all(row["ok"] for row in rows) else 1
+        mark = {True: "ok  ", False: "MISS", None: "    "}[row["ok"]]  # type: ignore[index]
+        print(f"{mark} {row['name']:<28} {row['value']:>8} {row['unit']:<3} {row['goal']}")
+    return 0 if all(row["ok"] is not False for row in rows) else 1
 
 
 if __name__ == "__main__":
