@@ -152,31 +152,48 @@ class URDriver:
         self._next_period: float | None = None
         self._control: Any = None
         self._receive: Any = None
+        self._connected = False
         self._servo_since_kick = False
         self._last_timestamp = -1.0
         self._last_timestamp_change = 0.0
 
     # ------------------------------------------------------------------ link
     def connect(self) -> None:
-        """Create the control and receive interfaces, upload the script, arm the watchdog."""
-        if self._control is not None:
+        """Open the control and receive links, upload the script, arm the watchdog.
+
+        The first call creates the ur_rtde objects; later calls (after :meth:`disconnect`)
+        reuse them through ``reconnect()``. (Destroying a ur_rtde interface holds the GIL for
+        ~0.5 s each, stalling the event loop, so the objects live as long as the driver:
+        keep one URDriver per arm for the life of the process.)
+        """
+        if self._connected:
             return
         import rtde_control
         import rtde_receive
 
-        try:
-            control = rtde_control.RTDEControlInterface(self.host, self.frequency)
-        except RuntimeError as exc:
-            raise classify_runtime_error(self.name, self.host, exc) from exc
-        try:
-            receive = rtde_receive.RTDEReceiveInterface(
-                self.host, self.frequency, TELEMETRY_VARIABLES
-            )
-        except RuntimeError as exc:
-            _quietly(control.disconnect)
-            raise classify_runtime_error(self.name, self.host, exc) from exc
-        self._control = control
-        self._receive = receive
+        if self._control is None:
+            try:
+                self._control = rtde_control.RTDEControlInterface(self.host, self.frequency)
+            except RuntimeError as exc:
+                raise classify_runtime_error(self.name, self.host, exc) from exc
+        elif not self._control.isConnected():
+            self._reconnect(self._control, "control")
+        if self._receive is None:
+            try:
+                self._receive = rtde_receive.RTDEReceiveInterface(
+                    self.host, self.frequency, TELEMETRY_VARIABLES
+                )
+            except RuntimeError as exc:
+                _quietly(self._control.disconnect)
+                raise classify_runtime_error(self.name, self.host, exc) from exc
+        elif not self._receive.isConnected():
+            try:
+                self._reconnect(self._receive, "receive")
+            except ArmError:
+                _quietly(self._control.disconnect)
+                raise
+        self._connected = True
+        self._servo_since_kick = False
         self._reset_staleness()
         try:
             self._arm_watchdog()
@@ -185,26 +202,66 @@ class URDriver:
             raise
         log.info("arm %s connected to %s", self.name, self.host)
 
+    def _reconnect(self, interface: Any, what: str) -> None:
+        try:
+            ok = interface.reconnect()
+        except RuntimeError as exc:
+            raise classify_runtime_error(self.name, self.host, exc) from exc
+        if not ok:
+            raise ArmConnectionError(
+                self.name, f"cannot reach the controller at {self.host} ({what} reconnect failed)"
+            )
+
     def _arm_watchdog(self) -> None:
         if self.watchdog_min_hz > 0.0:
             if not self._call("setWatchdog", self._control.setWatchdog, self.watchdog_min_hz):
                 self._raise_refused("setWatchdog")
 
     def disconnect(self) -> None:
-        """Stop the control script and close both interfaces. Idempotent; never raises."""
+        """Stop the control script and close both interfaces. Idempotent; never raises.
+
+        ``stopScript`` is only sent over a live, fresh link: on a dead or frozen controller
+        ur_rtde's stopScript blocks for seconds (or until the link returns). Takes about 1 s
+        (ur_rtde joins its threads with 500 ms sleeps).
+        """
+        if not self._connected:
+            return
+        self._connected = False
         control, receive = self._control, self._receive
-        self._control = None
-        self._receive = None
         if control is not None:
-            _quietly(control.stopScript)
+            if receive is not None and self._link_is_live(control, receive):
+                _quietly(control.stopScript)
             _quietly(control.disconnect)
         if receive is not None:
             _quietly(receive.disconnect)
 
+    def _link_is_live(self, control: Any, receive: Any) -> bool:
+        """True when both links are up and the controller timestamp is advancing."""
+        try:
+            if not control.isConnected() or not receive.isConnected():
+                return False
+            first = float(receive.getTimestamp())
+            deadline = time.monotonic() + self.stale_after_s
+            while time.monotonic() < deadline:
+                if float(receive.getTimestamp()) != first:
+                    return True
+                time.sleep(0.001)
+        except RuntimeError:
+            return False
+        return False
+
     def _require(self) -> tuple[Any, Any]:
-        if self._control is None or self._receive is None:
+        """The interfaces; ArmConnectionError when not connected or the control link is down.
+
+        Checked before every command: on a dead link ur_rtde's commands try to reconnect and
+        can block for seconds.
+        """
+        control, receive = self._control, self._receive
+        if not self._connected or control is None or receive is None:
             raise ArmConnectionError(self.name, f"not connected to {self.host}")
-        return self._control, self._receive
+        if not control.isConnected():
+            raise ArmConnectionError(self.name, f"RTDE control link to {self.host} lost")
+        return control, receive
 
     def _call(self, what: str, method: Any, *args: Any) -> Any:
         try:
@@ -297,13 +354,13 @@ class URDriver:
         """Unlock a protective stop (dashboard), re-upload the script, re-arm the watchdog."""
         import dashboard_client
 
-        if self._control is None:
+        control, receive = self._control, self._receive
+        if not self._connected or control is None or receive is None:
             self.connect()
-        control, receive = self._require()
-        if not control.isConnected() or not receive.isConnected():
+        elif not control.isConnected() or not receive.isConnected():
             self.disconnect()
             self.connect()
-            control, receive = self._require()
+        control, receive = self._require()
         dashboard = dashboard_client.DashboardClient(self.host)
         try:
             dashboard.connect()
@@ -322,6 +379,13 @@ class URDriver:
             time.sleep(0.005)
         if not self._call("reuploadScript", control.reuploadScript):
             self._raise_refused("reuploadScript")
+        # reuploadScript returns once the script is sent; commands are refused until the
+        # control interface itself sees the program playing.
+        deadline = time.monotonic() + 2.0
+        while not self._call("isProgramRunning", control.isProgramRunning):
+            if time.monotonic() > deadline:
+                self._raise_refused("reuploadScript (program did not start within 2 s)")
+            time.sleep(0.002)
         self._reset_staleness()
         self._arm_watchdog()
         log.info("arm %s recovered", self.name)

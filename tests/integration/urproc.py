@@ -54,10 +54,11 @@ class URSimProcess:
         return self.process.returncode
 
     def kill(self) -> None:
-        """SIGKILL at once (simulates a controller that vanishes)."""
+        """SIGKILL at once (simulates a controller that vanishes) and close the pipes."""
         if self.process.poll() is None:
             self.process.kill()
             self.process.wait(5.0)
+        self.terminate()
 
 
 def spawn_ur_sim(host: str, *extra_args: str, ready_timeout: float = 10.0) -> URSimProcess:

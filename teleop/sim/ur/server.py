@@ -385,6 +385,7 @@ class ControllerSimulator:
         if msg_type == rtde.RTDE_DATA_PACKAGE:
             self._rtde_input(conn, payload)
             return
+        log.debug("RTDE %s: %r %r", conn.peer, chr(msg_type), payload[:300])
         if msg_type == rtde.RTDE_REQUEST_PROTOCOL_VERSION:
             version = struct.unpack(">H", payload[:2])[0] if len(payload) >= 2 else 0
             accepted = 1 if version in (1, 2) else 0

@@ -1,0 +1,261 @@
+"""URDriver against the controller simulator, through the real ur_rtde 1.6.5 library."""
+
+from __future__ import annotations
+
+import math
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from urproc import read_record, spawn_ur_sim, start_ur_sim
+
+from teleop.arms.base import (
+    SAFETY_MODE_NORMAL,
+    SAFETY_MODE_PROTECTIVE_STOP,
+    ArmDriver,
+)
+from teleop.arms.ur import URDriver
+from teleop.errors import (
+    ArmCommandError,
+    ArmConnectionError,
+    ProtectiveStopError,
+    RegistersInUseError,
+    RemoteControlError,
+)
+from teleop.frames import Pose
+
+pytestmark = pytest.mark.integration
+
+
+def _offset(pose: Pose, dx: float = 0.0, dy: float = 0.0, dz: float = 0.0) -> Pose:
+    return (pose[0] + dx, pose[1] + dy, pose[2] + dz, pose[3], pose[4], pose[5])
+
+
+def test_driver_satisfies_protocol() -> None:
+    """URDriver is an ArmDriver (structural check of the protocol)."""
+    assert isinstance(URDriver("left", "127.0.0.1"), ArmDriver)
+
+
+def test_constructor_rejects_bad_parameters() -> None:
+    """Out-of-range lookahead, gain or frequency are refused with a message naming them."""
+    with pytest.raises(ValueError, match="lookahead"):
+        URDriver("left", "127.0.0.1", lookahead=0.5)
+    with pytest.raises(ValueError, match="gain"):
+        URDriver("left", "127.0.0.1", gain=5.0)
+    with pytest.raises(ValueError, match="frequency"):
+        URDriver("left", "127.0.0.1", frequency=1000.0)
+
+
+def _servo_sinusoid(driver: URDriver, seconds: float, errors: list[BaseException]) -> None:
+    try:
+        home = driver.read_telemetry().tcp_pose
+        start = time.perf_counter()
+        while True:
+            token = driver.init_period()
+            t = time.perf_counter() - start
+            if t > seconds:
+                break
+            ramp = min(1.0, t / 1.0)  # ramp the amplitude in over 1 s: no jump at the start
+            dx = 0.025 * ramp * math.sin(2 * math.pi * 0.2 * t)
+            driver.servo(_offset(home, dx=dx), 0.002)
+            driver.kick_watchdog()
+            driver.wait_period(token)
+        driver.servo_stop()
+    except BaseException as exc:  # noqa: BLE001 - reported by the test thread
+        errors.append(exc)
+
+
+def test_both_arms_servo_a_sinusoid_for_10_s(tmp_path: Path) -> None:
+    """Two arms on 127.0.0.1/127.0.0.2 stream servoL at 500 Hz for 10 s; TCP tracks within 2 mm."""
+    records = {"left": tmp_path / "left.jsonl", "right": tmp_path / "right.jsonl"}
+    with (
+        start_ur_sim("127.0.0.1", "--record", str(records["left"])) as left_sim,
+        start_ur_sim("127.0.0.2", "--record", str(records["right"])) as right_sim,
+    ):
+        drivers = [
+            URDriver("left", "127.0.0.1", lookahead=0.03),
+            URDriver("right", "127.0.0.2", lookahead=0.03),
+        ]
+        errors: list[BaseException] = []
+        try:
+            for driver in drivers:
+                driver.connect()
+            threads = [
+                threading.Thread(
+                    target=_servo_sinusoid, args=(d, 10.0, errors), name=f"arm-{d.name}"
+                )
+                for d in drivers
+            ]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join(20.0)
+            telemetry = [d.read_telemetry() for d in drivers]
+        finally:
+            closers = [threading.Thread(target=d.disconnect) for d in drivers]
+            for closer in closers:
+                closer.start()
+            for closer in closers:
+                closer.join(10.0)
+        left_sim.terminate()
+        right_sim.terminate()
+    assert not errors, errors
+    for item in telemetry:
+        assert item.safety_mode == SAFETY_MODE_NORMAL
+    for name, path in records.items():
+        servo = [r for r in read_record(path) if r["kind"] == "command" and r["cmd"] == "servoL"]
+        assert len(servo) > 4500, f"{name}: only {len(servo)} servoL commands arrived"
+        times = np.array([int(r["t_ns"]) for r in servo]) / 1e9  # type: ignore[call-overload]
+        assert times[-1] - times[0] > 9.5
+        settled = [r for r, t in zip(servo, times, strict=True) if t - times[0] > 2.0]
+        commanded = np.array([r["pose"] for r in settled], dtype=float)[:, :3]
+        actual = np.array([r["tcp"] for r in settled], dtype=float)[:, :3]
+        error = np.linalg.norm(commanded - actual, axis=1)
+        assert float(np.max(commanded[:, 0]) - np.min(commanded[:, 0])) > 0.045
+        assert float(error.max()) < 0.002, f"{name}: max tracking error {error.max() * 1e3:.2f} mm"
+
+
+def test_servo_stop_brings_the_arm_to_rest() -> None:
+    """servo_stop during a fast servo motion decelerates the arm to rest and it stays there."""
+    with start_ur_sim("127.0.4.1"):
+        driver = URDriver("left", "127.0.4.1", lookahead=0.03)
+        try:
+            driver.connect()
+            home = driver.read_telemetry().tcp_pose
+            for i in range(150):  # accelerate along y to 0.15 m/s
+                token = driver.init_period()
+                driver.servo(_offset(home, dy=0.0003 * i * min(1.0, i / 50)), 0.002)
+                driver.wait_period(token)
+            moving_from = driver.read_telemetry().tcp_pose
+            driver.servo_stop()
+            time.sleep(0.15)
+            rest_a = driver.read_telemetry().tcp_pose
+            time.sleep(0.2)
+            rest_b = driver.read_telemetry().tcp_pose
+        finally:
+            driver.disconnect()
+    assert abs(moving_from[1] - home[1]) > 0.01
+    assert math.dist(rest_a[:3], rest_b[:3]) < 1e-5
+
+
+def test_protective_stop_refuses_commands_until_recovered() -> None:
+    """After trigger_protective_stop, servo raises ProtectiveStopError; recover() restores it."""
+    with start_ur_sim("127.0.4.2"):
+        driver = URDriver("left", "127.0.4.2")
+        try:
+            driver.connect()
+            home = driver.read_telemetry().tcp_pose
+            driver.servo(home, 0.002)
+            driver.trigger_protective_stop()
+            telemetry = driver.read_telemetry()
+            assert telemetry.safety_mode == SAFETY_MODE_PROTECTIVE_STOP
+            assert telemetry.robot_mode == 7
+            with pytest.raises(ProtectiveStopError):
+                driver.servo(home, 0.002)
+            driver.servo_stop()  # already stopped: no error
+            driver.recover()
+            telemetry = driver.read_telemetry()
+            assert telemetry.safety_mode == SAFETY_MODE_NORMAL
+            assert telemetry.runtime_state == 2
+            for _ in range(20):
+                token = driver.init_period()
+                driver.servo(_offset(home, dz=0.001), 0.002)
+                driver.kick_watchdog()
+                driver.wait_period(token)
+        finally:
+            driver.disconnect()
+
+
+def test_second_control_client_gets_registers_in_use() -> None:
+    """A second URDriver on the same controller raises RegistersInUseError."""
+    with start_ur_sim("127.0.4.3"):
+        first = URDriver("left", "127.0.4.3")
+        second = URDriver("left-again", "127.0.4.3")
+        try:
+            first.connect()
+            with pytest.raises(RegistersInUseError, match="registers"):
+                second.connect()
+        finally:
+            second.disconnect()
+            first.disconnect()
+
+
+def test_remote_control_off_raises_remote_control_error() -> None:
+    """With remote control off (checked on non-localhost addresses) connect raises."""
+    with start_ur_sim("127.0.4.4", "--no-remote-control"):
+        driver = URDriver("right", "127.0.4.4")
+        try:
+            with pytest.raises(RemoteControlError, match="remote control"):
+                driver.connect()
+        finally:
+            driver.disconnect()
+
+
+def test_unreachable_host_raises_connection_error() -> None:
+    """No controller at the address: connect raises ArmConnectionError quickly."""
+    driver = URDriver("left", "127.0.4.99")
+    started = time.monotonic()
+    with pytest.raises(ArmConnectionError, match="cannot reach"):
+        driver.connect()
+    assert time.monotonic() - started < 2.0
+    with pytest.raises(ArmConnectionError, match="not connected"):
+        driver.read_telemetry()
+    driver.disconnect()
+
+
+def test_bad_pose_is_refused_without_moving(tmp_path: Path) -> None:
+    """A NaN or short pose raises ArmCommandError and no command reaches the controller."""
+    record = tmp_path / "bad.jsonl"
+    with start_ur_sim("127.0.4.5", "--record", str(record)) as sim:
+        driver = URDriver("left", "127.0.4.5")
+        try:
+            driver.connect()
+            with pytest.raises(ArmCommandError, match="finite"):
+                driver.servo((0.1, 0.2, math.nan, 0.0, 3.14, 0.0), 0.002)
+            with pytest.raises(ArmCommandError, match="6 numbers"):
+                driver.servo((0.1, 0.2), 0.002)  # type: ignore[arg-type]
+        finally:
+            driver.disconnect()
+        sim.terminate()
+    assert not [r for r in read_record(record) if r.get("cmd") == "servoL"]
+
+
+def test_stale_or_lost_controller_is_detected_and_reconnect_works() -> None:
+    """A frozen simulator makes read_telemetry raise within 100 ms; a restarted one reconnects."""
+    sim = spawn_ur_sim("127.0.4.6")
+    try:
+        driver = URDriver("left", "127.0.4.6", stale_after_s=0.05)
+        driver.connect()
+        driver.read_telemetry()
+        sim.process.send_signal(signal.SIGSTOP)  # alive but silent: only the timestamp tells
+        frozen_at = time.monotonic()
+        with pytest.raises(ArmConnectionError, match="stale"):
+            while time.monotonic() - frozen_at < 1.0:
+                driver.read_telemetry()
+                time.sleep(0.002)
+        assert time.monotonic() - frozen_at < 0.1
+        sim.process.send_signal(signal.SIGCONT)
+        driver.disconnect()
+        sim.terminate()
+        sim = spawn_ur_sim("127.0.4.6")
+        driver.connect()
+        killed_driver = driver
+        killed_driver.read_telemetry()
+        sim.kill()  # the controller vanishes: the link closes
+        killed_at = time.monotonic()
+        with pytest.raises(ArmConnectionError):
+            while time.monotonic() - killed_at < 1.0:
+                killed_driver.read_telemetry()
+                time.sleep(0.002)
+        assert time.monotonic() - killed_at < 0.1
+        killed_driver.disconnect()
+        sim = spawn_ur_sim("127.0.4.6")
+        driver.connect()
+        assert driver.read_telemetry().runtime_state == 2
+        driver.disconnect()
+    finally:
+        sim.process.send_signal(signal.SIGCONT)
+        sim.terminate()
