@@ -126,7 +126,8 @@ def _print_summary(service: Service) -> None:
 
 
 def _print_analysis(path: Path) -> None:
-    from teleop.toolkit import analyze, format_report, load_session
+    from teleop.toolkit.report import analyze, format_report
+    from teleop.toolkit.session import load_session
 
     try:
         session = load_session(path)

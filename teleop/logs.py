@@ -44,6 +44,6 @@ def configure_logging(
 
 
 def get_logger(name: str) -> structlog.typing.FilteringBoundLogger:
-    """A logger bound to ``logger=name``."""
-    logger: structlog.typing.FilteringBoundLogger = structlog.get_logger(name).bind(logger=name)
+    """A lazy logger bound to ``component=name``: it follows later `configure_logging` calls."""
+    logger: structlog.typing.FilteringBoundLogger = structlog.get_logger(component=name)
     return logger

@@ -52,8 +52,26 @@ def mapping_params(settings: Settings, arm: ArmName) -> MappingParams:
     )
 
 
-def _reachable(pose: Pose) -> bool:
-    return kinematics.reachable(pose, kinematics.HOME_Q)
+class IKReachability:
+    """Joint-limit check of a target by inverse kinematics, warm-started from the last solution.
+
+    Consecutive targets are close (motion limits), so seeding with the previous solution
+    converges in one or two iterations and stays on the same branch as the arm.
+    """
+
+    def __init__(self, seed: kinematics.Joints = kinematics.HOME_Q) -> None:
+        self._home = seed
+        self._seed = seed
+
+    def __call__(self, pose: Pose) -> bool:
+        q = kinematics.inverse(pose, self._seed, position_tolerance=1e-4,
+                               orientation_tolerance=1e-3, max_iterations=20)
+        if q is None:  # maybe the warm start went astray: one try from home
+            q = kinematics.inverse(pose, self._home)
+        if q is None:
+            return False
+        self._seed = q
+        return True
 
 
 def build_engine(
@@ -64,7 +82,7 @@ def build_engine(
     return Engine(
         mappings={
             arm: ArmMapping(mapping_params(settings, arm), similarity=calibrations.get(arm),
-                            reachable=_reachable)
+                            reachable=IKReachability())
             for arm in ARM_NAMES
         },
         grips={

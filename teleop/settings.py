@@ -47,11 +47,11 @@ class TrackingSettings(_Model):
 
 
 class OneEuroSettings(_Model):
-    """1-euro filter parameters (Casiez et al., CHI 2012)."""
+    """1-euro filter parameters (Casiez et al., CHI 2012); defaults measured in docs/filters.md."""
 
     min_cutoff_hz: PositiveFloat = 1.0
-    beta: NonNegativeFloat = 0.05
-    d_cutoff_hz: PositiveFloat = 1.0
+    beta: NonNegativeFloat = 0.1
+    d_cutoff_hz: PositiveFloat = 4.0
 
 
 class WorkspaceSettings(_Model):
@@ -97,7 +97,7 @@ class ArmSettings(_Model):
     servo_rate_hz: Annotated[float, Field(ge=10, le=1000, allow_inf_nan=False)] = 500.0
     lookahead_s: Annotated[float, Field(ge=0.03, le=0.2, allow_inf_nan=False)] = 0.05
     servo_gain: Annotated[float, Field(ge=100, le=2000, allow_inf_nan=False)] = 600.0
-    watchdog_min_hz: Annotated[float, Field(ge=1, le=1000, allow_inf_nan=False)] = 100.0
+    watchdog_min_hz: Annotated[float, Field(ge=1, le=500, allow_inf_nan=False)] = 25.0
     telemetry_stale_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = 0.1
     reconnect_initial_s: PositiveFloat = 0.2
     reconnect_max_s: PositiveFloat = 2.0

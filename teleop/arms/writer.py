@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from teleop.arms.base import ArmDriver, SetpointSent, Target, Telemetry
-from teleop.errors import ArmConnectionError, ArmError, ProtectiveStopError
+from teleop.errors import ArmCommandError, ArmConnectionError, ArmError, ProtectiveStopError
 from teleop.logs import get_logger
 
 ArmAction = Literal["stream", "hold", "servo_stop", "protective_stop"]
@@ -169,7 +169,10 @@ class ArmWriter:
                 self._post(self._on_link, self.name, True, "connected")
                 try:
                     self._servo_loop()
-                except ArmConnectionError as exc:
+                except (ArmConnectionError, ArmCommandError) as exc:
+                    # A refused command means the control script is no longer ours (stopped by
+                    # the robot-side watchdog, the pendant, another program): treat it as a lost
+                    # link, so the other arm halts and this one reconnects and waits for re-arm.
                     self.stats.link_losses += 1
                     self._post(self._on_link, self.name, False, str(exc))
                 finally:
