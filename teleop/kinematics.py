@@ -11,6 +11,7 @@ Conventions (as ur_rtde and the UR controller use them):
 Public names (stable; ``teleop.mapping`` and the controller simulator import them):
 ``DH_A``, ``DH_D``, ``DH_ALPHA``, ``JOINT_LOWER``, ``JOINT_UPPER``, ``JOINT_SPEED_LIMITS``,
 ``HOME_Q``, ``HOME_POSE``, ``REACH``, ``forward``, ``forward_matrix``, ``jacobian``,
+``forward_and_jacobian``,
 ``inverse``, ``reachable``, ``within_joint_limits``, ``rotvec_to_matrix``,
 ``matrix_to_rotvec``, ``pose_to_matrix``, ``matrix_to_pose``, ``pose_error``.
 
@@ -166,9 +167,18 @@ def matrix_to_pose(matrix: FloatArray) -> Pose:
 
 
 def _frames(q: FloatArray) -> list[FloatArray]:
-    """Base-to-joint-i transforms T_0..T_6 (T_0 = identity)."""
-    frames = [np.eye(4)]
-    t = np.eye(4)
+    """Base-to-joint-i transforms T_0..T_6 (T_0 = identity), each (4, 4).
+
+    Multiplied out in plain floats (one numpy array built at the end): several times faster
+    than six small numpy products, which matters at 500 Hz in the controller simulator.
+    """
+    # Running transform as rows r0, r1, r2 of a 3x4 matrix.
+    r00, r01, r02, r03 = 1.0, 0.0, 0.0, 0.0
+    r10, r11, r12, r13 = 0.0, 1.0, 0.0, 0.0
+    r20, r21, r22, r23 = 0.0, 0.0, 1.0, 0.0
+    out = [
+        [r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23],
+    ]
     for i in range(6):
         ct = math.cos(q[i])
         st = math.sin(q[i])
@@ -176,17 +186,33 @@ def _frames(q: FloatArray) -> list[FloatArray]:
         sa = _SA[i]
         a = DH_A[i]
         d = DH_D[i]
-        step = np.array(
-            [
-                [ct, -st * ca, st * sa, a * ct],
-                [st, ct * ca, -ct * sa, a * st],
-                [0.0, sa, ca, d],
-                [0.0, 0.0, 0.0, 1.0],
-            ]
-        )
-        t = t @ step
-        frames.append(t)
-    return frames
+        # Step matrix rows: [ct, -st*ca, st*sa, a*ct], [st, ct*ca, -ct*sa, a*st], [0, sa, ca, d]
+        s01 = -st * ca
+        s02 = st * sa
+        s03 = a * ct
+        s11 = ct * ca
+        s12 = -ct * sa
+        s13 = a * st
+        n00 = r00 * ct + r01 * st
+        n01 = r00 * s01 + r01 * s11 + r02 * sa
+        n02 = r00 * s02 + r01 * s12 + r02 * ca
+        n03 = r00 * s03 + r01 * s13 + r02 * d + r03
+        n10 = r10 * ct + r11 * st
+        n11 = r10 * s01 + r11 * s11 + r12 * sa
+        n12 = r10 * s02 + r11 * s12 + r12 * ca
+        n13 = r10 * s03 + r11 * s13 + r12 * d + r13
+        n20 = r20 * ct + r21 * st
+        n21 = r20 * s01 + r21 * s11 + r22 * sa
+        n22 = r20 * s02 + r21 * s12 + r22 * ca
+        n23 = r20 * s03 + r21 * s13 + r22 * d + r23
+        r00, r01, r02, r03 = n00, n01, n02, n03
+        r10, r11, r12, r13 = n10, n11, n12, n13
+        r20, r21, r22, r23 = n20, n21, n22, n23
+        out.append([r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23])
+    stacked = np.zeros((7, 4, 4))
+    stacked[:, :3, :] = np.array(out).reshape(7, 3, 4)
+    stacked[:, 3, 3] = 1.0
+    return list(stacked)
 
 
 def forward_matrix(q: Sequence[float] | FloatArray) -> FloatArray:
@@ -214,6 +240,12 @@ def _jacobian_from_frames(frames: list[FloatArray]) -> FloatArray:
 def jacobian(q: Sequence[float] | FloatArray) -> FloatArray:
     """Geometric Jacobian (6, 6): joint rates -> (linear m/s, angular rad/s) in the base frame."""
     return _jacobian_from_frames(_frames(_as_joints(q)))
+
+
+def forward_and_jacobian(q: Sequence[float] | FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Flange transform (4, 4) and geometric Jacobian (6, 6) at ``q``, sharing one FK pass."""
+    frames = _frames(_as_joints(q))
+    return frames[-1], _jacobian_from_frames(frames)
 
 
 def pose_error(target: FloatArray, current: FloatArray) -> FloatArray:

@@ -23,6 +23,7 @@ from urproc import REPO, read_record, start_ur_sim
 
 from teleop import kinematics as kin
 from teleop.sim.ur import ControllerSimulator
+from teleop.sim.ur.controller import Controller
 from teleop.sim.ur.dashboard import CONTROLLER_VERSION
 
 pytestmark = pytest.mark.integration
@@ -418,3 +419,51 @@ def test_record_is_flushed_on_sigterm(tmp_path: Path) -> None:
     assert status == 0
     events = [r.get("event") for r in read_record(record)]
     assert "protective_stop" in events
+
+
+# ---------------------------------------------------------------------- model (no sockets)
+def _servo_j(ctl: Controller, q: list[float], now: float) -> None:
+    values: dict[str, object] = {"input_int_register_0": 11}
+    for i, v in enumerate(q):
+        values[f"input_double_register_{i}"] = float(v)
+    values.update(
+        {
+            "input_double_register_8": 0.002,
+            "input_double_register_9": 0.03,
+            "input_double_register_10": 2000.0,
+        }
+    )
+    ctl.apply_inputs(values, 0, 0)  # type: ignore[arg-type]
+    ctl.step(now, int(now * 1e9))
+
+
+def test_servo_model_respects_joint_speed_limits() -> None:
+    """A servoJ target 0.2 rad away on the wrist moves at most 360 deg/s, then converges."""
+    ctl = Controller()
+    ctl.start_program("rtde_control", 0, 0)
+    start = list(kin.HOME_Q)
+    target = list(start)
+    target[5] += 0.2
+    last = start[5]
+    steps: list[float] = []
+    for k in range(1, 200):
+        _servo_j(ctl, target, k * 0.002)
+        now_q = float(ctl.state.q[5])
+        steps.append(now_q - last)
+        last = now_q
+    assert max(steps) <= 2 * math.pi * 0.002 + 1e-9
+    assert max(steps) > 0.9 * 2 * math.pi * 0.002  # the limit is what bounded the start
+    assert float(ctl.state.q[5]) == pytest.approx(target[5], abs=1e-4)
+    assert ctl.state.safety_mode == 1
+
+
+def test_servo_jump_is_refused_with_protective_stop() -> None:
+    """A servo set-point 0.5 rad from the current joints raises a protective stop."""
+    ctl = Controller()
+    ctl.start_program("rtde_control", 0, 0)
+    target = list(kin.HOME_Q)
+    target[0] += 0.5
+    _servo_j(ctl, target, 0.002)
+    assert ctl.state.safety_mode == 3
+    assert ctl.state.runtime_state == 1
+    assert float(ctl.state.q[0]) == pytest.approx(kin.HOME_Q[0], abs=1e-9)

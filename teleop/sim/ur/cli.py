@@ -93,7 +93,10 @@ def build_parser(prog: str = "teleop sim ur") -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run a simulator until SIGTERM or SIGINT; see the module docstring."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
+        return exc.code if isinstance(exc.code, int) else 2
     logging.basicConfig(
         stream=sys.stderr,
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),
@@ -129,12 +132,13 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         sim.stop()
         stats = sim.cycle_stats()
-        log.info(
-            "stopped after %d cycles; lateness p99 %.0f us, max %.0f us, %d overruns",
-            stats["cycles"],
-            stats["lateness_p99_us"],
-            stats["lateness_max_us"],
-            stats["overruns"],
-        )
+        if sim.cycles:
+            log.info(
+                "stopped after %d cycles; lateness p99 %.0f us, max %.0f us, %d overruns",
+                stats["cycles"],
+                stats["lateness_p99_us"],
+                stats["lateness_max_us"],
+                stats["overruns"],
+            )
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -610,8 +610,7 @@ class Controller:
         st.qdd = (st.qd - qd_old) / dt
         if st.mode != "servo":
             st.target_q = st.q.copy()
-        self._flange = kin.forward_matrix(st.q)
-        jac = kin.jacobian(st.q)
+        self._flange, jac = kin.forward_and_jacobian(st.q)
         self._tcp_speed = jac @ st.qd
 
     # ------------------------------------------------------------------ outputs
