@@ -50,16 +50,28 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n{'figure':<{width}}  {'value':>10}  {'unit':<6}  {'goal':<14}  ok")
     for r in rows:
         ok = {True: "yes", False: "NO", None: "-"}[r.get("ok")]
-        print(f"{r['name']:<{width}}  {_fmt(r['value']):>10}  {r.get('unit', ''):<6}  "
-              f"{r.get('goal', ''):<14}  {ok}")
+        print(
+            f"{r['name']:<{width}}  {_fmt(r['value']):>10}  {r.get('unit', ''):<6}  "
+            f"{r.get('goal', ''):<14}  {ok}"
+        )
     elapsed = time.monotonic() - t0
-    print(f"\n{len(rows)} figures in {elapsed:.0f} s on {platform.node()} "
-          f"({platform.processor() or platform.machine()}, Python {platform.python_version()})")
+    print(
+        f"\n{len(rows)} figures in {elapsed:.0f} s on {platform.node()} "
+        f"({platform.processor() or platform.machine()}, Python {platform.python_version()})"
+    )
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump({"rows": rows, "quick": args.quick, "elapsed_s": elapsed,
-                       "python": platform.python_version(), "machine": platform.machine()},
-                      fh, indent=2)
+            json.dump(
+                {
+                    "rows": rows,
+                    "quick": args.quick,
+                    "elapsed_s": elapsed,
+                    "python": platform.python_version(),
+                    "machine": platform.machine(),
+                },
+                fh,
+                indent=2,
+            )
     return 1 if failed else 0
 
 

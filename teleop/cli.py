@@ -17,7 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from teleop.errors import ConfigError, TeleopError
@@ -57,8 +57,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from teleop.demo import run_demo
 
-    return run_demo(duration_s=args.duration, config=args.config, keep=args.keep,
-                    verbose=args.verbose)
+    return run_demo(
+        duration_s=args.duration, config=args.config, keep=args.keep, verbose=args.verbose
+    )
 
 
 def cmd_operator(args: argparse.Namespace) -> int:
@@ -90,20 +91,26 @@ def cmd_analyze(rest: list[str]) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from teleop.calibrate_flow import run_calibrate
 
-    return run_calibrate(config=args.config, arm=args.arm, points=args.points,
-                         trigger=args.trigger, out_dir=args.out)
+    return run_calibrate(
+        config=args.config, arm=args.arm, points=args.points, trigger=args.trigger, out_dir=args.out
+    )
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from teleop.replay import run_replay
 
-    return run_replay(Path(args.source), config=args.config, realtime=args.realtime,
-                      out=Path(args.out) if args.out else None)
+    return run_replay(
+        Path(args.source),
+        config=args.config,
+        realtime=args.realtime,
+        out=Path(args.out) if args.out else None,
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="teleop", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="teleop", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("run", help="run the daemon")
@@ -154,9 +161,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _guard(lambda: cmd_sim(args, argv[2:]))
     args = parser.parse_args(argv)
     handlers = {
-        "run": cmd_run, "demo": cmd_demo, "check-config": cmd_check_config,
-        "calibrate": cmd_calibrate, "replay": cmd_replay,
-        "halt": cmd_operator, "resume": cmd_operator, "reset": cmd_operator,
+        "run": cmd_run,
+        "demo": cmd_demo,
+        "check-config": cmd_check_config,
+        "calibrate": cmd_calibrate,
+        "replay": cmd_replay,
+        "halt": cmd_operator,
+        "resume": cmd_operator,
+        "reset": cmd_operator,
         "status": cmd_operator,
     }
     if args.command == "sim":
@@ -164,8 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return _guard(lambda: handlers[args.command](args))
 
 
-def _guard(call: object) -> int:
-    assert callable(call)
+def _guard(call: Callable[[], int]) -> int:
     try:
         result = call()
     except ConfigError as exc:
@@ -174,4 +185,4 @@ def _guard(call: object) -> int:
         return _fail(str(exc), 1)
     except KeyboardInterrupt:
         return 130
-    return int(result)
+    return result

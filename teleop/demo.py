@@ -39,8 +39,10 @@ def _stats(values: list[float]) -> str:
     if not values:
         return "n/a"
     a = np.asarray(values)
-    return (f"p50 {np.percentile(a, 50):.3f}  p99 {np.percentile(a, 99):.3f}  "
-            f"max {a.max():.3f} ms  (n={a.size})")
+    return (
+        f"p50 {np.percentile(a, 50):.3f}  p99 {np.percentile(a, 99):.3f}  "
+        f"max {a.max():.3f} ms  (n={a.size})"
+    )
 
 
 def _progress(message: str) -> None:
@@ -60,41 +62,77 @@ async def _drive(service: Service, duration_s: float) -> bool:
         if time.monotonic() >= next_report:
             next_report += 5.0
             m = service.metrics
-            _progress(f"{time.monotonic() - t0:4.1f}/{duration_s:.0f} s  frames {m.frames}  "
-                      f"set-points L {m.setpoints['left']} R {m.setpoints['right']}  "
-                      f"state {service.engine.watchdog.overall_state().value}")
+            _progress(
+                f"{time.monotonic() - t0:4.1f}/{duration_s:.0f} s  frames {m.frames}  "
+                f"set-points L {m.setpoints['left']} R {m.setpoints['right']}  "
+                f"state {service.engine.watchdog.overall_state().value}"
+            )
     completed = not task.done()
     service.request_stop("demo finished" if completed else "stopped")
     await task
     return completed and service.exit_code == 0
 
 
-def run_demo(*, duration_s: float = 20.0, config: str | None = None, keep: str | None = None,
-             verbose: bool = False) -> int:
+def run_demo(
+    *,
+    duration_s: float = 20.0,
+    config: str | None = None,
+    keep: str | None = None,
+    verbose: bool = False,
+) -> int:
     """Run the demo; the exit code is the daemon's (0 after a clean run)."""
     workdir = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="teleop-demo-"))
     workdir.mkdir(parents=True, exist_ok=True)
     settings = _demo_settings(config, workdir)
     log_file = open(workdir / "daemon.log", "w", encoding="utf-8")  # noqa: SIM115
-    configure_logging(settings.logging.level, "json" if not verbose else "auto",
-                      stream=None if verbose else log_file)
+    configure_logging(
+        settings.logging.level,
+        "json" if not verbose else "auto",
+        stream=None if verbose else log_file,
+    )
     url = urlparse(settings.tracking.url)
     _progress(f"starting simulators (work dir {workdir})")
     try:
         with ExitStack() as stack:
-            tracking = stack.enter_context(SimProcess(
-                ["tracking", "--host", url.hostname or "127.0.0.1", "--port", str(url.port or 6437),
-                 "--motion", "demo", "--rate", "120", "--record", str(workdir / "tracking.jsonl")],
-                stderr_path=workdir / "sim-tracking.log", name="tracking"))
+            tracking = stack.enter_context(
+                SimProcess(
+                    [
+                        "tracking",
+                        "--host",
+                        url.hostname or "127.0.0.1",
+                        "--port",
+                        str(url.port or 6437),
+                        "--motion",
+                        "demo",
+                        "--rate",
+                        "120",
+                        "--record",
+                        str(workdir / "tracking.jsonl"),
+                    ],
+                    stderr_path=workdir / "sim-tracking.log",
+                    name="tracking",
+                )
+            )
             for arm in ARM_NAMES:
                 arm_settings = getattr(settings.arms, arm)
                 if arm_settings.backend == "ur_rtde":
-                    stack.enter_context(SimProcess(
-                        ["ur", "--host", arm_settings.host,
-                         "--record", str(workdir / f"ur-{arm}.jsonl")],
-                        stderr_path=workdir / f"sim-ur-{arm}.log", name=f"ur-{arm}"))
-            _progress(f"simulators ready: tracking {tracking.ready.get('url', '')}, "
-                      f"UR controllers on {settings.arms.left.host} and {settings.arms.right.host}")
+                    stack.enter_context(
+                        SimProcess(
+                            [
+                                "ur",
+                                "--host",
+                                arm_settings.host,
+                                "--record",
+                                str(workdir / f"ur-{arm}.jsonl"),
+                            ],
+                            stderr_path=workdir / f"sim-ur-{arm}.log",
+                            name=f"ur-{arm}",
+                        )
+                    )
+            _progress(
+                f"simulators ready: tracking {tracking.ready.get('url', '')}, "
+                f"UR controllers on {settings.arms.left.host} and {settings.arms.right.host}"
+            )
             _progress(f"running the daemon for {duration_s:.0f} s")
             with _make_runner(settings) as runner:
                 service = Service(settings)

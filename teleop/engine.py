@@ -19,7 +19,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from teleop.arms.base import Telemetry
-from teleop.calibration import Similarity
 from teleop.frames import ARM_NAMES, ArmName, Frame, Pose
 from teleop.gestures import GestureClassifier, GestureEvent
 from teleop.grip import GripDetector

@@ -148,12 +148,23 @@ class _TimedFilter:
     def filter(self, t_s: float, p: ArrayLike) -> FloatArray:
         """Feed one sample (device time in s, shape (3,)); return the filtered value (3,)."""
         t, v = _check_sample(t_s, p)
+        return np.array(self._step(t, v))
+
+    def filter_vec(self, t_s: float, p: tuple[float, float, float]) -> tuple[float, float, float]:
+        """:meth:`filter` on plain floats (no arrays): the mapping's fast path, same rules."""
+        t = float(t_s)
+        x, y, z = p
+        if not (math.isfinite(t) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            raise ValueError(f"filter sample must be finite, got t={t_s!r}, p={p!r}")
+        return self._step(t, (float(x), float(y), float(z)))
+
+    def _step(self, t: float, v: Vec) -> Vec:
         last_t = self._last_t
         if last_t is not None and self._last_out is not None:
             dt = t - last_t
             if dt <= 0.0:
                 self.ignored += 1
-                return np.array(self._last_out)
+                return self._last_out
             if dt > self.reset_after_s:
                 self.resets += 1
                 self._clear()
@@ -165,7 +176,7 @@ class _TimedFilter:
             out = self._first(v)
         self._last_t = t
         self._last_out = out
-        return np.array(out)
+        return out
 
 
 class PassThrough(_TimedFilter):

@@ -30,10 +30,15 @@ def mapping_params(settings: Settings, arm: ArmName) -> MappingParams:
     """The mapping parameters of one arm."""
     m = settings.mapping
     filter_params: dict[str, float] = (
-        {"min_cutoff": m.one_euro.min_cutoff_hz, "beta": m.one_euro.beta,
-         "d_cutoff": m.one_euro.d_cutoff_hz}
+        {
+            "min_cutoff": m.one_euro.min_cutoff_hz,
+            "beta": m.one_euro.beta,
+            "d_cutoff": m.one_euro.d_cutoff_hz,
+        }
         if m.filter == "one_euro"
-        else {"window": m.moving_average_window} if m.filter == "moving_average" else {}
+        else {"window": m.moving_average_window}
+        if m.filter == "moving_average"
+        else {}
     )
     return MappingParams(
         mode=m.mode,
@@ -64,8 +69,9 @@ class IKReachability:
         self._seed = seed
 
     def __call__(self, pose: Pose) -> bool:
-        q = kinematics.inverse(pose, self._seed, position_tolerance=1e-4,
-                               orientation_tolerance=1e-3, max_iterations=20)
+        q = kinematics.inverse(
+            pose, self._seed, position_tolerance=1e-4, orientation_tolerance=1e-3, max_iterations=20
+        )
         if q is None:  # maybe the warm start went astray: one try from home
             q = kinematics.inverse(pose, self._home)
         if q is None:
@@ -74,27 +80,39 @@ class IKReachability:
         return True
 
 
-def build_engine(
-    settings: Settings, calibrations: dict[ArmName, Similarity | None]
-) -> Engine:
+def build_engine(settings: Settings, calibrations: dict[ArmName, Similarity | None]) -> Engine:
     """The engine with every stage configured from ``settings``."""
     s = settings.safety
     return Engine(
         mappings={
-            arm: ArmMapping(mapping_params(settings, arm), similarity=calibrations.get(arm),
-                            reachable=IKReachability())
+            arm: ArmMapping(
+                mapping_params(settings, arm),
+                similarity=calibrations.get(arm),
+                reachable=IKReachability(),
+            )
             for arm in ARM_NAMES
         },
         grips={
-            arm: GripDetector(close_at=s.grab_close_at, open_at=s.grab_open_at,
-                              min_confidence=s.min_confidence)
+            arm: GripDetector(
+                close_at=s.grab_close_at, open_at=s.grab_open_at, min_confidence=s.min_confidence
+            )
             for arm in ARM_NAMES
         },
-        gestures=GestureClassifier(GestureParams(
-            halt_hold_s=s.halt_hold_s, resume_hold_s=s.resume_hold_s,
-            still_speed_mm_s=s.still_speed_mm_s, min_confidence=s.min_confidence)),
-        watchdog=Watchdog(WatchdogParams(
-            occlusion_timeout_s=s.occlusion_timeout_s, clamp_timeout_s=s.clamp_timeout_s,
-            freeze_scope=s.freeze_scope, min_confidence=s.min_confidence)),
+        gestures=GestureClassifier(
+            GestureParams(
+                halt_hold_s=s.halt_hold_s,
+                resume_hold_s=s.resume_hold_s,
+                still_speed_mm_s=s.still_speed_mm_s,
+                min_confidence=s.min_confidence,
+            )
+        ),
+        watchdog=Watchdog(
+            WatchdogParams(
+                occlusion_timeout_s=s.occlusion_timeout_s,
+                clamp_timeout_s=s.clamp_timeout_s,
+                freeze_scope=s.freeze_scope,
+                min_confidence=s.min_confidence,
+            )
+        ),
         assigner=HandAssigner(),
     )

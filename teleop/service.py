@@ -26,6 +26,7 @@ import concurrent.futures
 import datetime as dt
 import os
 import signal
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Coroutine
@@ -53,6 +54,7 @@ from teleop.tracking import FrameLimits, TrackingClient, TrackingStats
 from teleop.watchdog import Transition
 
 log = get_logger("teleop.service")
+GIL_SWITCH_INTERVAL_S = 0.0002
 
 
 def build_driver(arm: ArmName, settings: ArmSettings) -> ArmDriver:
@@ -79,8 +81,9 @@ def build_gripper(settings: ArmSettings) -> Gripper | None:
     from teleop.arms.grippers import RobotiqGripper, ToolDigitalOutputGripper
 
     if settings.gripper == "robotiq":
-        return RobotiqGripper(settings.host, speed=settings.gripper_speed,
-                              force=settings.gripper_force)
+        return RobotiqGripper(
+            settings.host, speed=settings.gripper_speed, force=settings.gripper_force
+        )
     return ToolDigitalOutputGripper(settings.host)
 
 
@@ -104,10 +107,28 @@ def load_calibrations(settings: Settings) -> dict[ArmName, Similarity | None]:
 def tracking_stats(stats: TrackingStats) -> dict[str, Any]:
     """The tracking client's counters as a JSON-able dict."""
     return {
-        "frames": stats.frames, "invalid": dict(stats.invalid), "invalid_total": stats.invalid_total,
-        "dropped_hands": dict(stats.dropped_hands), "connects": stats.connects,
-        "reconnects": stats.reconnects, "oversized": stats.oversized,
+        "frames": stats.frames,
+        "invalid": dict(stats.invalid),
+        "invalid_total": stats.invalid_total,
+        "dropped_hands": dict(stats.dropped_hands),
+        "connects": stats.connects,
+        "reconnects": stats.reconnects,
+        "oversized": stats.oversized,
         "header_version": stats.header_version,
+    }
+
+
+def _calibration_summary(cal: Similarity | None) -> dict[str, Any] | None:
+    """What the session recording keeps of an arm's calibration."""
+    if cal is None:
+        return None
+    return {
+        "method": cal.method,
+        "scale": cal.scale,
+        "rotation": cal.rotation.tolist(),
+        "translation_m": cal.translation.tolist(),
+        "rms_m": cal.rms_m,
+        "n_points": cal.n_points,
     }
 
 
@@ -147,18 +168,23 @@ class Service:
         self.settings = settings
         self.calibrations = load_calibrations(settings)
         self.engine: Engine = build_engine(settings, self.calibrations)
-        self._drivers = drivers or {arm: build_driver(arm, getattr(settings.arms, arm))
-                                    for arm in ARM_NAMES}
-        self._grippers = grippers if grippers is not None else {
-            arm: build_gripper(getattr(settings.arms, arm)) for arm in ARM_NAMES
+        self._drivers = drivers or {
+            arm: build_driver(arm, getattr(settings.arms, arm)) for arm in ARM_NAMES
         }
+        self._grippers = (
+            grippers
+            if grippers is not None
+            else {arm: build_gripper(getattr(settings.arms, arm)) for arm in ARM_NAMES}
+        )
         self.metrics = ServiceMetrics()
         self.intake: LatestQueue[Frame] = LatestQueue(maxsize=4)
         self.writers: dict[ArmName, ArmWriter] = {}
         self.tracking = TrackingClient(
             settings.tracking.url,
-            limits=FrameLimits(max_abs_position_mm=settings.tracking.max_position_mm,
-                               max_message_bytes=settings.tracking.max_message_bytes),
+            limits=FrameLimits(
+                max_abs_position_mm=settings.tracking.max_position_mm,
+                max_message_bytes=settings.tracking.max_message_bytes,
+            ),
             max_message_bytes=settings.tracking.max_message_bytes,
             backoff_initial_s=settings.tracking.backoff_initial_s,
             backoff_max_s=settings.tracking.backoff_max_s,
@@ -216,6 +242,9 @@ class Service:
         """Run until stopped; 0 after a clean stop, 1 after a fault."""
         loop = asyncio.get_running_loop()
         self._loop = loop
+        # The writer threads must get the GIL promptly when a new target arrives; CPython's
+        # default 5 ms switch interval would add up to 5 ms to the control-loop latency.
+        sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
         if self._install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self._on_signal, sig)
@@ -227,9 +256,12 @@ class Service:
             self._start_grippers()
             control = ControlServer(self.control_path, self._on_control)
             await control.start()
-            log.info("daemon started", control=self.control_path,
-                     session=str(self.session_path) if self.session_path else None,
-                     tracking=self.settings.tracking.url)
+            log.info(
+                "daemon started",
+                control=self.control_path,
+                session=str(self.session_path) if self.session_path else None,
+                tracking=self.settings.tracking.url,
+            )
             self.started.set()
             async with asyncio.TaskGroup() as tg:
                 tasks = [
@@ -270,8 +302,7 @@ class Service:
         self.recorder.record("/settings", {"toml": settings_to_toml(self.settings)})
         self.recorder.record(
             "/calibration",
-            {arm: (cal.as_dict() if cal is not None else None)
-             for arm, cal in self.calibrations.items()},
+            {arm: _calibration_summary(cal) for arm, cal in self.calibrations.items()},
         )
 
     def _start_writers(self, loop: asyncio.AbstractEventLoop) -> None:
@@ -299,10 +330,16 @@ class Service:
             pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix=f"grip-{arm}")
             self._grip_pools[arm] = pool
             future = pool.submit(gripper.activate)
-            future.add_done_callback(
-                lambda f, arm=arm: f.exception() and log.warning(
-                    "gripper activation failed", arm=arm, error=str(f.exception()))
-            )
+            future.add_done_callback(self._gripper_activated(arm))
+
+    @staticmethod
+    def _gripper_activated(arm: ArmName) -> Callable[[concurrent.futures.Future[None]], None]:
+        def done(future: concurrent.futures.Future[None]) -> None:
+            error = future.exception()
+            if error is not None:
+                log.warning("gripper activation failed", arm=arm, error=str(error))
+
+        return done
 
     def _halt_all_now(self) -> None:
         """Tell both writers to stop at once (thread-safe, non-blocking)."""
@@ -325,8 +362,12 @@ class Service:
         if self.recorder is not None:
             log.info("stopping: recording")
             stats = await asyncio.to_thread(self.recorder.close)
-            log.info("recording closed", path=str(stats.path), written=stats.written,
-                     dropped=stats.dropped)
+            log.info(
+                "recording closed",
+                path=str(stats.path),
+                written=stats.written,
+                dropped=stats.dropped,
+            )
 
     def _on_signal(self, sig: signal.Signals) -> None:
         self._signals += 1
@@ -418,14 +459,17 @@ class Service:
         self.recorder.record("/hands", frame, frame.received_ns)
         mapped_ns = time.monotonic_ns()
         for arm, mapped in out.targets.items():
-            self.recorder.record(f"/{arm}/target", {
-                "frame_id": frame.id,
-                "frame_received_ns": frame.received_ns,
-                "mapped_ns": mapped_ns,
-                "pose": list(mapped.pose),
-                "hand_position": list(mapped.raw_position),
-                "clamped": mapped.clamped,
-            })
+            self.recorder.record(
+                f"/{arm}/target",
+                {
+                    "frame_id": frame.id,
+                    "frame_received_ns": frame.received_ns,
+                    "mapped_ns": mapped_ns,
+                    "pose": list(mapped.pose),
+                    "hand_position": list(mapped.raw_position),
+                    "clamped": mapped.clamped,
+                },
+            )
 
     def _apply(self, transitions: list[Transition]) -> None:
         """Push the watchdog's decision to the writers and log each change with its cause."""
@@ -435,12 +479,24 @@ class Service:
                 writer.set_action(action)
         for t in transitions:
             self.metrics.transitions += 1
-            log.info("safety transition", arm=t.arm, from_state=t.from_state.value,
-                     to_state=t.to_state.value, cause=t.cause)
+            log.info(
+                "safety transition",
+                arm=t.arm,
+                from_state=t.from_state.value,
+                to_state=t.to_state.value,
+                cause=t.cause,
+            )
             if self.recorder is not None:
-                self.recorder.record("/safety", {
-                    "at_ns": time.monotonic_ns(), "arm": t.arm, "from": t.from_state.value,
-                    "to": t.to_state.value, "cause": t.cause})
+                self.recorder.record(
+                    "/safety",
+                    {
+                        "at_ns": time.monotonic_ns(),
+                        "arm": t.arm,
+                        "from": t.from_state.value,
+                        "to": t.to_state.value,
+                        "cause": t.cause,
+                    },
+                )
 
     def _on_setpoint(self, sent: SetpointSent) -> None:
         arm = sent.arm
@@ -480,9 +536,17 @@ class Service:
         self.metrics.grip_commands += 1
         if gripper is None or pool is None:
             if self.recorder is not None:
-                self.recorder.record(f"/{arm}/gripper", {
-                    "command": command, "gesture_ns": gesture_ns, "sent_ns": time.monotonic_ns(),
-                    "done_ns": None, "object_detected": None, "ok": False})
+                self.recorder.record(
+                    f"/{arm}/gripper",
+                    {
+                        "command": command,
+                        "gesture_ns": gesture_ns,
+                        "sent_ns": time.monotonic_ns(),
+                        "done_ns": None,
+                        "object_detected": None,
+                        "ok": False,
+                    },
+                )
             return
         action: Callable[[], None] = gripper.close if command == "close" else gripper.open
         sent_ns = time.monotonic_ns()
@@ -496,15 +560,23 @@ class Service:
             except TeleopError as exc:
                 ok = False
                 log.warning("gripper command failed", arm=arm, command=command, error=str(exc))
-            return {"command": command, "gesture_ns": gesture_ns, "sent_ns": sent_ns,
-                    "done_ns": time.monotonic_ns(), "object_detected": detected, "ok": ok}
+            return {
+                "command": command,
+                "gesture_ns": gesture_ns,
+                "sent_ns": sent_ns,
+                "done_ns": time.monotonic_ns(),
+                "object_detected": detected,
+                "ok": ok,
+            }
 
         future = pool.submit(run)
         if self.recorder is not None:
             recorder = self.recorder
             future.add_done_callback(
-                lambda f: recorder.record(f"/{arm}/gripper", f.result()) if not f.exception()
-                else None)
+                lambda f: (
+                    recorder.record(f"/{arm}/gripper", f.result()) if not f.exception() else None
+                )
+            )
 
     async def _on_control(self, command: str) -> dict[str, Any]:
         if command == "status":
@@ -514,8 +586,11 @@ class Service:
         if result.accepted and command == "reset":
             for writer in self.writers.values():
                 writer.request_recover()
-        return {"ok": result.accepted, "message": result.reason,
-                "state": self.engine.watchdog.overall_state().value}
+        return {
+            "ok": result.accepted,
+            "message": result.reason,
+            "state": self.engine.watchdog.overall_state().value,
+        }
 
 
 def run_service(settings: Settings, **kwargs: Any) -> int:
@@ -535,4 +610,3 @@ def _make_runner(settings: Settings) -> asyncio.Runner:
         except ImportError:
             log.info("uvloop not installed: using the asyncio event loop")
     return asyncio.Runner()
-

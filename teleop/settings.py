@@ -120,7 +120,10 @@ class ArmsSettings(_Model):
 
     @model_validator(mode="after")
     def _check(self) -> ArmsSettings:
-        if self.left.backend == "ur_rtde" == self.right.backend and self.left.host == self.right.host:
+        if (
+            self.left.backend == "ur_rtde" == self.right.backend
+            and self.left.host == self.right.host
+        ):
             raise ValueError(f"left and right arms share the host {self.left.host!r}")
         return self
 
@@ -207,7 +210,9 @@ def settings_from_dict(data: dict[str, Any], *, source: str = "settings") -> Set
         errors = exc.errors()
         lines = [_describe(e) for e in errors]
         first_key = ".".join(str(p) for p in errors[0]["loc"]) if errors else None
-        raise ConfigError(f"{source}: invalid settings:\n  " + "\n  ".join(lines), key=first_key) from None
+        raise ConfigError(
+            f"{source}: invalid settings:\n  " + "\n  ".join(lines), key=first_key
+        ) from None
 
 
 def load_settings(path: str | Path | None) -> Settings:

@@ -98,8 +98,12 @@ class SimulatedArm:
         with self._lock:
             self._advance()
             pose = (
-                self._pose[0], self._pose[1], self._pose[2],
-                self._pose[3], self._pose[4], self._pose[5],
+                self._pose[0],
+                self._pose[1],
+                self._pose[2],
+                self._pose[3],
+                self._pose[4],
+                self._pose[5],
             )
             return Telemetry(
                 tcp_pose=pose,
