@@ -163,6 +163,32 @@ def _print_summary(service: Service) -> None:
     print(f"  inter-arm skew       {_stats(list(m.skew_ms))}")
 
 
+def tracking_error_mm(session: Any, arm: str) -> tuple[np.ndarray, float] | None:
+    """|TCP - commanded target| (mm) at each telemetry sample after the first second.
+
+    The target is the mapped hand path (after clamp and motion limits), interpolated at the
+    telemetry read times and shifted by the lag that best aligns the two paths (returned, s),
+    so the figure is the path error rather than the servo's constant delay.
+    """
+    data = session.arms[arm]
+    targets, telemetry = data.targets, data.telemetry
+    if len(targets) < 10 or len(telemetry) < 10:
+        return None
+    t_target = targets.frame_received_ns / 1e9
+    t_tcp = telemetry.read_ns / 1e9
+    keep = t_tcp > t_tcp[0] + 1.0
+    if keep.sum() < 10:
+        return None
+    best: tuple[np.ndarray, float] | None = None
+    for lag_ms in range(0, 201, 2):
+        shifted = t_tcp[keep] - lag_ms / 1e3
+        ref = np.stack([np.interp(shifted, t_target, targets.pose[:, i]) for i in range(3)], 1)
+        err = np.linalg.norm(telemetry.tcp_pose[keep, :3] - ref, axis=1) * 1e3
+        if best is None or float(np.mean(err)) < float(np.mean(best[0])):
+            best = (err, lag_ms / 1e3)
+    return best
+
+
 def _print_analysis(path: Path) -> None:
     from teleop.toolkit.report import analyze, format_report
     from teleop.toolkit.session import load_session
@@ -173,5 +199,14 @@ def _print_analysis(path: Path) -> None:
     except Exception as exc:  # the demo still succeeded; say why there is no analysis
         print(f"\nanalysis failed: {exc}")
         return
+    print("  tracking error (mapped hand path vs simulated TCP, at the best-aligning lag):")
+    for arm in ARM_NAMES:
+        result = tracking_error_mm(session, arm)
+        if result is None:
+            print(f"    {arm:<5}  n/a (too little data)")
+            continue
+        err, lag = result
+        print(f"    {arm:<5}  mean {err.mean():.2f}  p95 {np.percentile(err, 95):.2f}  "
+              f"max {err.max():.2f} mm  at lag {lag * 1e3:.0f} ms  (n={err.size})")
     print()
     print(format_report(report))

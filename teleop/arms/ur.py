@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from collections.abc import Sequence
 from typing import Any, Literal
@@ -221,19 +222,27 @@ class URDriver:
         """Stop the control script and close both interfaces. Idempotent; never raises.
 
         ``stopScript`` is only sent over a live, fresh link: on a dead or frozen controller
-        ur_rtde's stopScript blocks for seconds (or until the link returns). Takes about 1 s
-        (ur_rtde joins its threads with 500 ms sleeps).
+        ur_rtde's stopScript blocks for seconds (or until the link returns). Takes about 0.5 s
+        (ur_rtde joins its threads with 500 ms sleeps; both interfaces close concurrently).
         """
         if not self._connected:
             return
         self._connected = False
         control, receive = self._control, self._receive
-        if control is not None:
-            if receive is not None and self._link_is_live(control, receive):
-                _quietly(control.stopScript)
-            _quietly(control.disconnect)
+        if control is not None and receive is not None and self._link_is_live(control, receive):
+            _quietly(control.stopScript)
+        # Each ur_rtde disconnect sleeps about 0.5 s with the GIL released: close both
+        # interfaces at once so a clean stop of the daemon stays well under 1 s.
+        closer: threading.Thread | None = None
         if receive is not None:
-            _quietly(receive.disconnect)
+            closer = threading.Thread(
+                target=_quietly, args=(receive.disconnect,), name=f"{self.name}-close", daemon=True
+            )
+            closer.start()
+        if control is not None:
+            _quietly(control.disconnect)
+        if closer is not None:
+            closer.join(2.0)
 
     def _link_is_live(self, control: Any, receive: Any) -> bool:
         """True when both links are up and the controller timestamp is advancing."""

@@ -129,7 +129,7 @@ class ArmWriter:
         self._future = self._loop.run_in_executor(self._executor, self._run)
         return self._future
 
-    async def stop(self, timeout_s: float = 1.0) -> None:
+    async def stop(self, timeout_s: float = 2.0) -> None:
         """Stop streaming, stop the arm, disconnect. Idempotent; waits for the thread."""
         self._stopping.set()
         self._wake.set()
