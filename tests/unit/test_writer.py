@@ -1,0 +1,196 @@
+"""The per-arm writer thread: newest target wins, stop actions once, link loss and re-arm."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+from teleop.arms.base import SetpointSent, Target, Telemetry
+from teleop.arms.simulated import SimulatedArm
+from teleop.arms.writer import ArmAction, ArmWriter
+from teleop.errors import ArmConnectionError
+from teleop.frames import Pose
+
+HOME: Pose = (0.05, 0.3, 0.25, 3.14159, 0.0, 0.0)
+
+
+class RecordingArm(SimulatedArm):
+    """The in-process simulated arm, counting calls and able to drop its link on request."""
+
+    def __init__(self) -> None:
+        super().__init__("left", home=HOME)
+        self.calls: list[str] = []
+        self.fail_next_telemetry = False
+        self.connects = 0
+
+    def connect(self) -> None:
+        self.connects += 1
+        self.calls.append("connect")
+        super().connect()
+
+    def servo(self, pose: Pose, dt: float) -> None:
+        self.calls.append("servo")
+        super().servo(pose, dt)
+
+    def servo_stop(self) -> None:
+        self.calls.append("servo_stop")
+        super().servo_stop()
+
+    def trigger_protective_stop(self) -> None:
+        self.calls.append("protective_stop")
+        super().trigger_protective_stop()
+
+    def read_telemetry(self) -> Telemetry:
+        if self.fail_next_telemetry:
+            self.fail_next_telemetry = False
+            raise ArmConnectionError(self.name, "telemetry stale (test)")
+        return super().read_telemetry()
+
+    def disconnect(self) -> None:
+        self.calls.append("disconnect")
+        super().disconnect()
+
+
+async def _with_writer(
+    arm: RecordingArm, scenario: object, rate_hz: float = 500.0
+) -> tuple[list[SetpointSent], list[tuple[str, bool, str]]]:
+    loop = asyncio.get_running_loop()
+    sent: list[SetpointSent] = []
+    links: list[tuple[str, bool, str]] = []
+    writer = ArmWriter(
+        "left",
+        arm,
+        rate_hz=rate_hz,
+        loop=loop,
+        on_setpoint=sent.append,
+        on_telemetry=lambda _a, _t: None,
+        on_link=lambda *a: links.append(a),
+        reconnect_initial_s=0.01,
+        reconnect_max_s=0.05,
+    )
+    writer.start()
+    try:
+        assert callable(scenario)
+        await scenario(writer)
+    finally:
+        await writer.stop()
+    return sent, links
+
+
+async def _wait(predicate: object, within_s: float = 2.0) -> None:
+    assert callable(predicate)
+    deadline = time.monotonic() + within_s
+    while not predicate():
+        assert time.monotonic() < deadline, "condition not reached in time"
+        await asyncio.sleep(0.002)
+
+
+def _target(i: int, dx: float = 0.0) -> Target:
+    pose = (HOME[0] + dx, *HOME[1:])
+    return Target(pose, i, time.monotonic_ns())  # type: ignore[arg-type]
+
+
+def test_new_target_is_sent_once_as_setpoint_and_streamed() -> None:
+    """Each new target produces exactly one SetpointSent, then keeps being streamed."""
+    arm = RecordingArm()
+
+    async def scenario(writer: ArmWriter) -> None:
+        await _wait(lambda: writer.connected)
+        writer.set_action("stream")
+        writer.set_target(_target(1, 0.01))
+        await asyncio.sleep(0.05)
+        writer.set_target(_target(2, 0.02))
+        await asyncio.sleep(0.05)
+
+    sent, _ = asyncio.run(_with_writer(arm, scenario))
+    assert [s.frame_id for s in sent] == [1, 2]
+    assert arm.calls.count("servo") > 20  # streamed at the servo rate, not once per target
+    assert sent[0].sent_ns >= sent[0].frame_received_ns
+
+
+def test_newest_target_wins() -> None:
+    """Targets replaced faster than the writer runs are skipped; the newest is sent."""
+    arm = RecordingArm()
+
+    async def scenario(writer: ArmWriter) -> None:
+        await _wait(lambda: writer.connected)
+        writer.set_action("stream")
+        for i in range(50):
+            writer.set_target(_target(i, 0.0001 * i))
+        await asyncio.sleep(0.05)
+
+    sent, _ = asyncio.run(_with_writer(arm, scenario))
+    assert sent[-1].frame_id == 49
+    assert len(sent) < 50
+
+
+def test_hold_without_target_commands_nothing() -> None:
+    """Before any target (FREEZE at start) the writer only feeds the watchdog."""
+    arm = RecordingArm()
+
+    async def scenario(writer: ArmWriter) -> None:
+        await _wait(lambda: writer.connected)
+        await asyncio.sleep(0.05)
+
+    sent, _ = asyncio.run(_with_writer(arm, scenario))
+    assert sent == []
+    assert "servo" not in arm.calls
+
+
+def test_servo_stop_and_protective_stop_are_sent_once() -> None:
+    """HALT sends servoStop once and stops streaming; PROTECTIVE_STOP triggers once."""
+    arm = RecordingArm()
+
+    async def scenario(writer: ArmWriter) -> None:
+        await _wait(lambda: writer.connected)
+        writer.set_action("stream")
+        writer.set_target(_target(1))
+        await asyncio.sleep(0.03)
+        writer.set_action("servo_stop")
+        await asyncio.sleep(0.03)
+        servos = arm.calls.count("servo")
+        await asyncio.sleep(0.03)
+        assert arm.calls.count("servo") == servos  # nothing streamed while halted
+        writer.set_action("protective_stop")
+        await asyncio.sleep(0.03)
+
+    asyncio.run(_with_writer(arm, scenario))
+    assert arm.calls.count("servo_stop") == 1
+    assert arm.calls.count("protective_stop") == 1
+
+
+def test_link_loss_reconnects_and_forgets_the_target() -> None:
+    """A lost link is reported, the writer reconnects, and it does not resume the old target."""
+    arm = RecordingArm()
+    actions: list[ArmAction] = []
+
+    async def scenario(writer: ArmWriter) -> None:
+        await _wait(lambda: writer.connected)
+        writer.set_action("stream")
+        writer.set_target(_target(1, 0.01))
+        await asyncio.sleep(0.03)
+        arm.fail_next_telemetry = True
+        await _wait(lambda: arm.connects >= 2)
+        await _wait(lambda: writer.connected)
+        before = arm.calls.count("servo")
+        await asyncio.sleep(0.05)
+        actions.append(writer.action)
+        assert arm.calls.count("servo") == before  # no target after the reconnect
+
+    _, links = asyncio.run(_with_writer(arm, scenario))
+    ups = [up for _, up, _ in links]
+    assert ups[:3] == [True, False, True]
+
+
+def test_stop_decelerates_a_streaming_arm_and_disconnects() -> None:
+    """Stopping the writer while streaming sends servoStop before disconnecting."""
+    arm = RecordingArm()
+
+    async def scenario(writer: ArmWriter) -> None:
+        await _wait(lambda: writer.connected)
+        writer.set_action("stream")
+        writer.set_target(_target(1))
+        await asyncio.sleep(0.02)
+
+    asyncio.run(_with_writer(arm, scenario))
+    assert arm.calls[-2:] == ["servo_stop", "disconnect"]
