@@ -201,6 +201,20 @@ class Similarity:
         """``rotation @ permutation``: 3x3, turns a leap-frame direction into the base frame."""
         return self.rotation @ self.permutation
 
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (lists and floats): the transform and its diagnostics."""
+        return {
+            "method": self.method,
+            "scale": self.scale,
+            "rotation": self.rotation.tolist(),
+            "translation_m": self.translation.tolist(),
+            "permutation": self.permutation.tolist(),
+            "rms_m": self.rms_m,
+            "residuals_m": self.residuals_m.tolist(),
+            "singular_values_m": list(self.singular_values),
+            "n_points": self.n_points,
+        }
+
     def apply(self, p_leap_mm: ArrayLike) -> FloatArray:
         """Map a leap point (shape (3,), mm) to the base frame: shape (3,), metres."""
         p = np.asarray(p_leap_mm, dtype=np.float64)

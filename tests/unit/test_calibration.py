@@ -309,6 +309,17 @@ def test_identity_similarity_is_the_bare_permutation() -> None:
     assert sim.method == "manual"
 
 
+def test_as_dict_is_json_ready() -> None:
+    """as_dict() gives plain JSON types with the transform and its diagnostics."""
+    leap, robot = good_pairs()
+    sim = fit_similarity(leap, robot)
+    doc = json.loads(json.dumps(sim.as_dict()))
+    assert doc["method"] == "umeyama"
+    assert np.allclose(doc["rotation"], sim.rotation)
+    assert len(doc["residuals_m"]) == 5
+    assert doc["rms_m"] == sim.rms_m
+
+
 def test_save_load_round_trip(tmp_path: Path) -> None:
     """A saved calibration loads back with the same transform, residuals and method."""
     leap, robot = good_pairs()

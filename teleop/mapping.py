@@ -1,0 +1,834 @@
+"""Hand -> robot target for one arm (pure: no I/O, no clock; time is an argument).
+
+Pipeline of :meth:`ArmMapping.step`, in this order:
+
+1. **Filter** the palm (leap frame, mm) on the device timestamp (:mod:`teleop.filters`). When
+   the orientation follows the palm, the direction and normal are filtered too, as the virtual
+   points ``palm + 100 mm * direction`` and ``palm + 100 mm * normal`` through the same filter
+   kind (so one parameter set, in mm, serves all three).
+2. **Position**, base frame, metres:
+   relative (the paper) ``x = x_anchor + k * R @ P @ (p - p_anchor) * 1e-3``;
+   absolute ``x = s * R @ P @ p * 1e-3 + t``. ``P`` is the fixed axis permutation
+   (:data:`AXIS_PERMUTATION`), ``(s, R, t)`` the arm's :class:`~teleop.calibration.Similarity`
+   (relative mode uses only its rotation; without one ``R = I``) and ``k`` the gain.
+   The anchors are taken at the first sample after :meth:`ArmMapping.engage`.
+3. **Orientation**, relative to the anchor (the robot's orientation when it engaged and the palm's
+   at the anchor sample): ``"fixed"`` keeps the anchor orientation; ``"roll_yaw"`` (the paper)
+   applies the change of the palm's roll ``atan2(n.x, -n.y)`` (a rotation about leap +z) and yaw
+   ``atan2(d.x, -d.z)`` (about leap -y), pitch fixed; ``"full"`` applies the palm's whole change of
+   orientation. The change is expressed in the base frame (through ``R @ P``) and applied on the
+   left: ``R_target = dR @ R_anchor``. Per-axis limits: each component of the rotation vector of
+   ``dR`` (base x, y, z) is clipped to ``+-orientation_limit_rad``.
+4. **Workspace**: the exact nearest point of box ∩ reach sphere (:meth:`Workspace.clamp`), then,
+   when a ``reachable(pose)`` check (inverse kinematics) is given and fails, the last permissible
+   target is kept instead. Either counts as clamped; ``pinned_since`` is the ``now`` at which the
+   current run of clamped targets began (the watchdog stops the arms when it lasts > 1 s). Only
+   the target is checked by IK, not the limiter's intermediate commands between two checked
+   targets (they lie within a few mm of one; the controller's own joint limits stay in force).
+5. **Motion limits, last**, relative to the previous commanded pose and ``dt = now - previous
+   now``: the velocity is steered toward the target (braking so it can stop within the remaining
+   distance), its change limited to ``max_linear_accel * dt`` and its magnitude to
+   ``max_linear_speed``; the same for the orientation with the angular limits. So consecutive
+   commands never differ by more than ``max_linear_speed * dt`` (and ``max_angular_speed * dt``),
+   whatever happened upstream. The result is projected into the workspace once more (a projection
+   onto a convex set never lengthens a step, so the bound still holds; when it shortens one, at a
+   wall, the acceleration limit may be exceeded in that step); an arm that engaged outside the
+   workspace is brought in at the limited speed instead. A gap
+   ``dt > MotionLimits.max_step_s`` counts as ``max_step_s`` from rest (the arm held its last
+   target meanwhile). ``dt <= 0`` repeats the previous command.
+
+Poses are ``(x, y, z, rx, ry, rz)``: metres and a rotation vector (radians) in the base frame,
+as ur_rtde takes them. Successive rotation vectors are kept continuous (the equivalent vector
+nearest to the previous one), so ``|r|`` may exceed pi.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from teleop.calibration import AXIS_PERMUTATION, MM_TO_M, Similarity
+from teleop.errors import CalibrationError
+from teleop.filters import DEFAULT_FILTER_KIND, FilterKind, make_filter
+from teleop.frames import Hand, Pose, Vec3
+
+__all__ = [
+    "AXIS_PERMUTATION",
+    "ArmMapping",
+    "MappedTarget",
+    "MappingParams",
+    "MotionLimits",
+    "Workspace",
+    "leap_to_robot_axes",
+    "matrix_to_rotvec",
+    "rotvec_to_matrix",
+]
+
+FloatArray = NDArray[np.float64]
+Mode = Literal["relative", "absolute"]
+Orientation = Literal["fixed", "roll_yaw", "full"]
+
+VIRTUAL_POINT_MM = 100.0
+"""Lever of the virtual points used to filter the palm direction and normal, mm."""
+
+
+def leap_to_robot_axes(p_mm: ArrayLike) -> FloatArray:
+    """``P @ p * 1e-3``: a leap vector (shape (3,), mm) in robot-aligned axes, metres."""
+    out: FloatArray = (AXIS_PERMUTATION @ np.asarray(p_mm, dtype=np.float64)) * MM_TO_M
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Small 3-D algebra on plain floats (numpy's per-call overhead dominates at this size).
+# Mat: a 3x3 matrix as 9 floats, row-major.
+
+Mat = tuple[float, float, float, float, float, float, float, float, float]
+_I3: Mat = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+_ZERO: Vec3 = (0.0, 0.0, 0.0)
+
+
+def _norm(v: Vec3) -> float:
+    return math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+
+
+def _mat(m: FloatArray) -> Mat:
+    a = m.tolist()
+    return (a[0][0], a[0][1], a[0][2], a[1][0], a[1][1], a[1][2], a[2][0], a[2][1], a[2][2])
+
+
+def _mul(a: Mat, b: Mat) -> Mat:
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return (
+        a0 * b0 + a1 * b3 + a2 * b6,
+        a0 * b1 + a1 * b4 + a2 * b7,
+        a0 * b2 + a1 * b5 + a2 * b8,
+        a3 * b0 + a4 * b3 + a5 * b6,
+        a3 * b1 + a4 * b4 + a5 * b7,
+        a3 * b2 + a4 * b5 + a5 * b8,
+        a6 * b0 + a7 * b3 + a8 * b6,
+        a6 * b1 + a7 * b4 + a8 * b7,
+        a6 * b2 + a7 * b5 + a8 * b8,
+    )
+
+
+def _mul_t(a: Mat, b: Mat) -> Mat:
+    """``a @ b.T``."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = a
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = b
+    return (
+        a0 * b0 + a1 * b1 + a2 * b2,
+        a0 * b3 + a1 * b4 + a2 * b5,
+        a0 * b6 + a1 * b7 + a2 * b8,
+        a3 * b0 + a4 * b1 + a5 * b2,
+        a3 * b3 + a4 * b4 + a5 * b5,
+        a3 * b6 + a4 * b7 + a5 * b8,
+        a6 * b0 + a7 * b1 + a8 * b2,
+        a6 * b3 + a7 * b4 + a8 * b5,
+        a6 * b6 + a7 * b7 + a8 * b8,
+    )
+
+
+def _apply(a: Mat, v: Vec3) -> Vec3:
+    x, y, z = v
+    return (
+        a[0] * x + a[1] * y + a[2] * z,
+        a[3] * x + a[4] * y + a[5] * z,
+        a[6] * x + a[7] * y + a[8] * z,
+    )
+
+
+def _rv_to_mat(w: Vec3) -> Mat:
+    """Rodrigues: rotation vector (rad) -> rotation matrix."""
+    x, y, z = w
+    theta2 = x * x + y * y + z * z
+    if theta2 < 1e-24:
+        return (1.0, -z, y, z, 1.0, -x, -y, x, 1.0)
+    theta = math.sqrt(theta2)
+    s = math.sin(theta) / theta
+    c = (1.0 - math.cos(theta)) / theta2
+    return (
+        1.0 - c * (y * y + z * z),
+        c * x * y - s * z,
+        c * x * z + s * y,
+        c * x * y + s * z,
+        1.0 - c * (x * x + z * z),
+        c * y * z - s * x,
+        c * x * z - s * y,
+        c * y * z + s * x,
+        1.0 - c * (x * x + y * y),
+    )
+
+
+def _mat_to_rv(m: Mat) -> Vec3:
+    """Rotation matrix -> rotation vector with ``|r| <= pi``, robust near 0 and pi."""
+    m0, m1, m2, m3, m4, m5, m6, m7, m8 = m
+    vx, vy, vz = m7 - m5, m2 - m6, m3 - m1  # 2 sin(theta) * axis
+    vn = math.sqrt(vx * vx + vy * vy + vz * vz)
+    cos_t = min(1.0, max(-1.0, (m0 + m4 + m8 - 1.0) * 0.5))
+    theta = math.atan2(0.5 * vn, cos_t)  # accurate near 0 and pi, unlike acos
+    if theta < 1e-6:
+        return (0.5 * vx, 0.5 * vy, 0.5 * vz)
+    if theta > math.pi - 1e-4:
+        # sin(theta) ~ 0: the axis from the symmetric part, its sign from the skew part.
+        d = (m0 - cos_t, m4 - cos_t, m8 - cos_t)
+        i = 0 if d[0] >= d[1] and d[0] >= d[2] else (1 if d[1] >= d[2] else 2)
+        if i == 0:
+            ax, ay, az = d[0], 0.5 * (m1 + m3), 0.5 * (m2 + m6)
+        elif i == 1:
+            ax, ay, az = 0.5 * (m1 + m3), d[1], 0.5 * (m5 + m7)
+        else:
+            ax, ay, az = 0.5 * (m2 + m6), 0.5 * (m5 + m7), d[2]
+        n = math.sqrt(ax * ax + ay * ay + az * az)
+        if ax * vx + ay * vy + az * vz < 0.0:
+            n = -n
+        k = theta / n
+        return (ax * k, ay * k, az * k)
+    k = theta / vn
+    return (vx * k, vy * k, vz * k)
+
+
+def _nearest_equivalent(rv: Vec3, previous: Vec3) -> Vec3:
+    """The rotation vector of the same rotation as ``rv`` nearest to ``previous``."""
+    theta = _norm(rv)
+    if theta < 1e-12:
+        p_norm = _norm(previous)
+        if p_norm < math.pi:
+            return rv
+        ax, ay, az = previous[0] / p_norm, previous[1] / p_norm, previous[2] / p_norm
+    else:
+        ax, ay, az = rv[0] / theta, rv[1] / theta, rv[2] / theta
+    best = rv
+    best_d = (rv[0] - previous[0]) ** 2 + (rv[1] - previous[1]) ** 2 + (rv[2] - previous[2]) ** 2
+    for k in (-2, -1, 1, 2):
+        mag = theta + 2.0 * math.pi * k
+        cand = (ax * mag, ay * mag, az * mag)
+        d = (
+            (cand[0] - previous[0]) ** 2
+            + (cand[1] - previous[1]) ** 2
+            + (cand[2] - previous[2]) ** 2
+        )
+        if d < best_d:
+            best, best_d = cand, d
+    return best
+
+
+def rotvec_to_matrix(rotvec: ArrayLike) -> FloatArray:
+    """Rodrigues: rotation vector (3,), rad -> 3x3 rotation matrix."""
+    x, y, z = np.asarray(rotvec, dtype=np.float64).tolist()
+    return np.array(_rv_to_mat((x, y, z))).reshape(3, 3)
+
+
+def matrix_to_rotvec(rot: ArrayLike) -> FloatArray:
+    """3x3 rotation matrix -> rotation vector (3,), ``|r| <= pi``, robust near 0 and pi."""
+    return np.array(_mat_to_rv(_mat(np.asarray(rot, dtype=np.float64))))
+
+
+def _palm_basis(direction: Vec3, normal: Vec3) -> Mat | None:
+    """Rotation whose columns are (d, -n, d x -n), orthonormalised, leap frame; None when
+    degenerate."""
+    dn = _norm(direction)
+    if dn < 1e-9:
+        return None
+    e0 = (direction[0] / dn, direction[1] / dn, direction[2] / dn)
+    ux, uy, uz = -normal[0], -normal[1], -normal[2]
+    dot = ux * e0[0] + uy * e0[1] + uz * e0[2]
+    ux, uy, uz = ux - dot * e0[0], uy - dot * e0[1], uz - dot * e0[2]
+    un = math.sqrt(ux * ux + uy * uy + uz * uz)
+    if un < 1e-6:
+        return None
+    e1 = (ux / un, uy / un, uz / un)
+    e2 = (
+        e0[1] * e1[2] - e0[2] * e1[1],
+        e0[2] * e1[0] - e0[0] * e1[2],
+        e0[0] * e1[1] - e0[1] * e1[0],
+    )
+    return (e0[0], e1[0], e2[0], e0[1], e1[1], e2[1], e0[2], e1[2], e2[2])
+
+
+def _palm_roll_yaw(direction: Vec3, normal: Vec3) -> tuple[float, float]:
+    """leapjs angles: roll = atan2(n.x, -n.y), yaw = atan2(d.x, -d.z)."""
+    return (math.atan2(normal[0], -normal[1]), math.atan2(direction[0], -direction[2]))
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters
+
+
+def _vec3(name: str, value: ArrayLike) -> FloatArray:
+    arr = np.array(value, dtype=np.float64)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Workspace:
+    """One arm's permitted TCP positions: an axis-aligned box intersected with a reach sphere.
+
+    All in the arm's base frame, metres. Defaults: the paper's box ``x in [-0.4, 0.4]``,
+    ``y in [0.1, 0.7]``, ``z in [0, 0.5]`` and a 0.5 m sphere about the UR3e shoulder
+    ``(0, 0, 0.15185)``. Give each arm its own instance to change them.
+    """
+
+    box_min: FloatArray = field(default_factory=lambda: np.array([-0.4, 0.1, 0.0]))
+    box_max: FloatArray = field(default_factory=lambda: np.array([0.4, 0.7, 0.5]))
+    reach_center: FloatArray = field(default_factory=lambda: np.array([0.0, 0.0, 0.15185]))
+    reach_radius: float = 0.5
+    _lo: tuple[float, float, float] = field(init=False, repr=False)
+    _hi: tuple[float, float, float] = field(init=False, repr=False)
+    _c: tuple[float, float, float] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        lo = _vec3("Workspace.box_min", self.box_min)
+        hi = _vec3("Workspace.box_max", self.box_max)
+        c = _vec3("Workspace.reach_center", self.reach_center)
+        r = float(self.reach_radius)
+        if not np.all(lo < hi):
+            raise ValueError(f"Workspace.box_min {lo.tolist()} must be below box_max {hi.tolist()}")
+        if not (math.isfinite(r) and r > 0.0):
+            raise ValueError(f"Workspace.reach_radius must be > 0, got {self.reach_radius!r}")
+        gap = float(np.linalg.norm(np.clip(c, lo, hi) - c))
+        if gap >= r:
+            raise ValueError(
+                f"Workspace is empty: the box is {gap:.3f} m from the reach centre, beyond the "
+                f"reach radius {r:.3f} m"
+            )
+        object.__setattr__(self, "box_min", lo)
+        object.__setattr__(self, "box_max", hi)
+        object.__setattr__(self, "reach_center", c)
+        object.__setattr__(self, "reach_radius", r)
+        object.__setattr__(self, "_lo", (float(lo[0]), float(lo[1]), float(lo[2])))
+        object.__setattr__(self, "_hi", (float(hi[0]), float(hi[1]), float(hi[2])))
+        object.__setattr__(self, "_c", (float(c[0]), float(c[1]), float(c[2])))
+
+    def contains(self, p: ArrayLike, tol: float = 1e-9) -> bool:
+        """True when ``p`` (3,) is inside the box and the sphere, within ``tol`` metres."""
+        x, y, z = np.asarray(p, dtype=np.float64).tolist()
+        return self.contains_vec((x, y, z), tol)
+
+    def contains_vec(self, p: Vec3, tol: float = 1e-9) -> bool:
+        """:meth:`contains` on plain floats."""
+        lo, hi = self._lo, self._hi
+        for i in range(3):
+            if not (lo[i] - tol <= p[i] <= hi[i] + tol):
+                return False
+        return math.sqrt(_dist2(p, self._c)) <= self.reach_radius + tol
+
+    def clamp(self, p: ArrayLike) -> tuple[FloatArray, bool]:
+        """The nearest point of box ∩ sphere to ``p`` (3,), and whether ``p`` was outside.
+
+        Exact: the projection is ``clip(c + v (p - c), box)`` for the largest ``v`` in (0, 1]
+        that keeps it within the sphere (the Lagrange condition of the ball constraint). Along
+        ``v`` each clipped coordinate is constant and each free one moves linearly, so the
+        squared distance to the centre is ``F + v^2 G`` piecewise between the ``v`` at which
+        coordinates enter or leave the box; the root is found on the right piece in closed
+        form. The result is always inside both (a last shrink step absorbs rounding).
+        """
+        arr = np.asarray(p, dtype=np.float64)
+        if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"workspace clamp needs 3 finite numbers, got {p!r}")
+        x, y, z = arr.tolist()
+        out, was = self.clamp_vec((x, y, z))
+        return np.array(out), was
+
+    def clamp_vec(self, p: Vec3) -> tuple[Vec3, bool]:
+        """:meth:`clamp` on plain floats (``p`` must be finite)."""
+        lo, hi, c = self._lo, self._hi, self._c
+        r2 = self.reach_radius * self.reach_radius
+        boxed = (
+            min(max(p[0], lo[0]), hi[0]),
+            min(max(p[1], lo[1]), hi[1]),
+            min(max(p[2], lo[2]), hi[2]),
+        )
+        if _dist2(boxed, c) <= r2:
+            return boxed, boxed != p
+        d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]]
+        v = _ball_box_parameter(d, lo, hi, c, r2)
+        out = _clip_along(v, d, lo, hi, c)
+        shrink = 0
+        while _dist2(out, c) > r2 and shrink < 60:
+            v *= 1.0 - 1e-12 * (4.0**shrink)
+            out = _clip_along(v, d, lo, hi, c)
+            shrink += 1
+        return out, True
+
+
+def _clip_along(
+    v: float,
+    d: list[float],
+    lo: tuple[float, float, float],
+    hi: tuple[float, float, float],
+    c: tuple[float, float, float],
+) -> Vec3:
+    return (
+        min(max(c[0] + v * d[0], lo[0]), hi[0]),
+        min(max(c[1] + v * d[1], lo[1]), hi[1]),
+        min(max(c[2] + v * d[2], lo[2]), hi[2]),
+    )
+
+
+def _dist2(a: Sequence[float], b: Sequence[float]) -> float:
+    return (a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2
+
+
+def _ball_box_parameter(
+    d: list[float],
+    lo: tuple[float, float, float],
+    hi: tuple[float, float, float],
+    c: tuple[float, float, float],
+    r2: float,
+) -> float:
+    """Largest ``v`` in [0, 1] with ``|clip(c + v d) - c|^2 <= r2`` (see Workspace.clamp)."""
+    # Breakpoints where a coordinate of c + v d crosses a face of the box.
+    points = {0.0, 1.0}
+    for i in range(3):
+        if d[i] != 0.0:
+            for bound in (lo[i], hi[i]):
+                v = (bound - c[i]) / d[i]
+                if 0.0 < v < 1.0:
+                    points.add(v)
+    knots = sorted(points)
+    for a, b in zip(knots[:-1], knots[1:], strict=True):
+        mid = 0.5 * (a + b)
+        fixed = 0.0
+        free = 0.0
+        for i in range(3):
+            y = c[i] + mid * d[i]
+            if y < lo[i]:
+                fixed += (lo[i] - c[i]) ** 2
+            elif y > hi[i]:
+                fixed += (hi[i] - c[i]) ** 2
+            else:
+                free += d[i] * d[i]
+        end = fixed + b * b * free
+        if end >= r2:
+            if free <= 0.0:
+                return a
+            v = math.sqrt(max(r2 - fixed, 0.0) / free)
+            return min(max(v, a), b)
+    return 1.0
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """TCP limits applied last (base frame). Linear m/s and m/s^2, angular rad/s and rad/s^2.
+
+    ``max_step_s``: a time step longer than this (the mapping was not called, e.g. while frozen)
+    is treated as this long and starting from rest.
+    """
+
+    max_linear_speed: float = 0.25
+    max_linear_accel: float = 2.5
+    max_angular_speed: float = 1.0
+    max_angular_accel: float = 10.0
+    max_step_s: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in (
+            "max_linear_speed",
+            "max_linear_accel",
+            "max_angular_speed",
+            "max_angular_accel",
+            "max_step_s",
+        ):
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"MotionLimits.{name} must be finite and > 0, got {value!r}")
+            object.__setattr__(self, name, value)
+
+
+def _default_filter_params() -> dict[str, float]:
+    return {}
+
+
+@dataclass(frozen=True, eq=False)
+class MappingParams:
+    """Everything that configures one arm's mapping.
+
+    Attributes:
+        mode: ``"relative"`` (the paper; anchors at engage) or ``"absolute"`` (needs a
+            calibration).
+        gain: ``k`` of the relative mode, dimensionless (robot m per hand m).
+        orientation: ``"fixed"``, ``"roll_yaw"`` (the paper) or ``"full"``.
+        orientation_limit_rad: limit of each base-frame component of the orientation change
+            from the anchor, radians: one number for all three axes or ``(x, y, z)``.
+        workspace: the arm's :class:`Workspace`.
+        limits: the arm's :class:`MotionLimits`.
+        filter_kind, filter_params: the palm filter (:func:`teleop.filters.make_filter`).
+        similarity: the calibration, when not given to :class:`ArmMapping` directly.
+    """
+
+    mode: Mode = "relative"
+    gain: float = 1.5
+    orientation: Orientation = "fixed"
+    orientation_limit_rad: float | tuple[float, float, float] = 1.0
+    workspace: Workspace = field(default_factory=Workspace)
+    limits: MotionLimits = field(default_factory=MotionLimits)
+    filter_kind: FilterKind = DEFAULT_FILTER_KIND
+    filter_params: Mapping[str, Any] = field(default_factory=_default_filter_params)
+    similarity: Similarity | None = None
+
+    def __post_init__(self) -> None:
+        if self.mode not in ("relative", "absolute"):
+            raise ValueError(f"mapping mode must be 'relative' or 'absolute', got {self.mode!r}")
+        if self.orientation not in ("fixed", "roll_yaw", "full"):
+            raise ValueError(
+                f"orientation must be 'fixed', 'roll_yaw' or 'full', got {self.orientation!r}"
+            )
+        if not (math.isfinite(self.gain) and self.gain > 0.0):
+            raise ValueError(f"mapping gain must be finite and > 0, got {self.gain!r}")
+        lim = self.orientation_limit_rad
+        limits = (lim, lim, lim) if isinstance(lim, int | float) else tuple(lim)
+        if len(limits) != 3 or not all(math.isfinite(v) and v > 0.0 for v in limits):
+            raise ValueError(f"orientation_limit_rad must be > 0 (one or three), got {lim!r}")
+        make_filter(self.filter_kind, **dict(self.filter_params))  # validates kind and params
+
+    @property
+    def orientation_limits(self) -> tuple[float, float, float]:
+        """The per-axis limits (x, y, z), radians."""
+        lim = self.orientation_limit_rad
+        if isinstance(lim, int | float):
+            return (float(lim), float(lim), float(lim))
+        return (float(lim[0]), float(lim[1]), float(lim[2]))
+
+
+@dataclass(frozen=True, slots=True)
+class MappedTarget:
+    """One step's result.
+
+    Attributes:
+        pose: the commanded pose ``(x, y, z, rx, ry, rz)``, base frame, m and rad.
+        raw_position: the target position before the workspace clamp and motion limits, m.
+        clamped: the target was outside the workspace or unreachable.
+        pinned_since: ``now`` at which the current run of clamped targets began, else None.
+        engaged_anchor: this step captured the anchors (its pose is the engage pose).
+        limited: the motion limits changed the command (it trails the target).
+    """
+
+    pose: Pose
+    raw_position: Vec3
+    clamped: bool
+    pinned_since: float | None
+    engaged_anchor: bool
+    limited: bool = False
+
+
+# --------------------------------------------------------------------------------------------
+# The mapping
+
+
+# --------------------------------------------------------------------------------------------
+# The mapping
+
+
+def _limit_vector(error: Vec3, v_prev: Vec3, dt: float, v_max: float, a_max: float) -> Vec3:
+    """Velocity that steers ``error`` (target - current) to zero under the speed and
+    acceleration limits: toward the target at ``min(v_max, dist / dt, sqrt(2 a_max dist))``
+    (so it can still brake in time), its change capped at ``a_max dt``, its norm at ``v_max``."""
+    ex, ey, ez = error
+    dist = math.sqrt(ex * ex + ey * ey + ez * ez)
+    if dist > 0.0:
+        k = min(v_max, dist / dt, math.sqrt(2.0 * a_max * dist)) / dist
+        dx, dy, dz = ex * k - v_prev[0], ey * k - v_prev[1], ez * k - v_prev[2]
+    else:
+        dx, dy, dz = -v_prev[0], -v_prev[1], -v_prev[2]
+    dv = math.sqrt(dx * dx + dy * dy + dz * dz)
+    max_dv = a_max * dt
+    if dv > max_dv:
+        f = max_dv / dv
+        dx, dy, dz = dx * f, dy * f, dz * f
+    vx, vy, vz = v_prev[0] + dx, v_prev[1] + dy, v_prev[2] + dz
+    vn = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if vn > v_max:
+        f = v_max / vn
+        vx, vy, vz = vx * f, vy * f, vz * f
+    return (vx, vy, vz)
+
+
+def _as_vec(value: Sequence[float], what: str) -> Vec3:
+    x, y, z = (float(value[0]), float(value[1]), float(value[2]))
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise ValueError(f"hand {what} must be finite, got {tuple(value)!r}")
+    return (x, y, z)
+
+
+class ArmMapping:
+    """Hand -> commanded pose for one arm (see the module docstring for the stages).
+
+    Args:
+        params: the configuration.
+        similarity: the arm's calibration (overrides ``params.similarity``). Relative mode uses
+            its rotation (identity when None); absolute mode needs it.
+        reachable: optional ``pose -> bool`` joint-space check (inverse kinematics) of the
+            clamped target.
+
+    Raises:
+        CalibrationError: absolute mode without a calibration.
+    """
+
+    def __init__(
+        self,
+        params: MappingParams,
+        *,
+        similarity: Similarity | None = None,
+        reachable: Callable[[Pose], bool] | None = None,
+    ) -> None:
+        self.params = params
+        sim = similarity if similarity is not None else params.similarity
+        if params.mode == "absolute" and sim is None:
+            raise CalibrationError("absolute mapping needs a calibration (run the calibration)")
+        self.similarity = sim
+        self._reachable = reachable
+        m = _mat(sim.base_from_leap_rotation if sim is not None else AXIS_PERMUTATION)
+        self._m: Mat = m  # leap axes -> base axes (R @ P)
+        self._roll_axis: Vec3 = (m[2], m[5], m[8])  # M @ (0, 0, 1)
+        self._yaw_axis: Vec3 = (-m[1], -m[4], -m[7])  # M @ (0, -1, 0)
+        if sim is not None:
+            k = sim.scale * MM_TO_M
+            self._abs_m: Mat = tuple(k * v for v in m)  # type: ignore[assignment]
+            t = sim.translation.tolist()
+            self._abs_t: Vec3 = (t[0], t[1], t[2])
+        else:
+            self._abs_m, self._abs_t = _I3, _ZERO
+        self._gain_m = params.gain * MM_TO_M
+        self._workspace = params.workspace
+        self._limits = params.limits
+        self._orient_limits = params.orientation_limits
+        self._follow = params.orientation != "fixed"
+        kind, fparams = params.filter_kind, dict(params.filter_params)
+        self._filters = tuple(_make_vec_filter(kind, fparams) for _ in range(3))
+        self._engaged = False
+        self._needs_anchor = False
+        self._engage_pose: Pose = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self._x_anchor: Vec3 = _ZERO
+        self._r_anchor: Mat = _I3
+        self._p_anchor: Vec3 = _ZERO
+        self._mb_anchor: Mat | None = None  # M @ B0: the anchor palm in base axes
+        self._ry_anchor = (0.0, 0.0)
+        self._x_cmd: Vec3 = _ZERO
+        self._r_cmd: Mat = _I3
+        self._rv_cmd: Vec3 = _ZERO
+        self._v: Vec3 = _ZERO
+        self._w: Vec3 = _ZERO
+        self._now: float | None = None
+        self._last_ok: tuple[Vec3, Mat] | None = None
+        self._pinned_since: float | None = None
+        self._last_pose: Pose | None = None
+
+    @property
+    def engaged(self) -> bool:
+        """True between :meth:`engage` and :meth:`disengage`."""
+        return self._engaged
+
+    @property
+    def last_pose(self) -> Pose | None:
+        """The last commanded pose, or None before the first step."""
+        return self._last_pose
+
+    def engage(self, robot_pose: Pose | Sequence[float]) -> None:
+        """(Re)engage motion from ``robot_pose`` (where the arm is or was last commanded).
+
+        The next sample becomes the hand anchor, ``robot_pose`` the robot anchor and the start
+        of the motion limiter (at rest); the filters restart and the clamp timer clears.
+        Raises ValueError unless ``robot_pose`` is 6 finite numbers.
+        """
+        if len(robot_pose) != 6:
+            raise ValueError(f"engage needs a 6-vector pose, got {robot_pose!r}")
+        pose = tuple(float(v) for v in robot_pose)
+        if not all(math.isfinite(v) for v in pose):
+            raise ValueError(f"engage needs a finite pose, got {robot_pose!r}")
+        x, y, z, rx, ry, rz = pose
+        self._engage_pose = (x, y, z, rx, ry, rz)
+        self._x_anchor = self._x_cmd = (x, y, z)
+        self._rv_cmd = (rx, ry, rz)
+        self._r_anchor = self._r_cmd = _rv_to_mat((rx, ry, rz))
+        self._v = self._w = _ZERO
+        self._now = None
+        self._last_ok = None
+        self._pinned_since = None
+        for f in self._filters:
+            f.reset()
+        self._engaged = True
+        self._needs_anchor = True
+
+    def disengage(self) -> None:
+        """Stop mapping: :meth:`step` returns None until the next :meth:`engage`."""
+        self._engaged = False
+        self._needs_anchor = False
+
+    def step(self, hand: Hand, device_t_s: float, now: float) -> MappedTarget | None:
+        """Map one hand sample (device time s, local monotonic ``now`` s) to a command.
+
+        Returns None when not engaged. Raises ValueError for non-finite hand data (the state
+        is left as it was).
+        """
+        if not self._engaged:
+            return None
+        palm = _as_vec(hand.palm_position, "palm_position")
+        if self._follow:
+            d = _as_vec(hand.direction, "direction")
+            n = _as_vec(hand.palm_normal, "palm_normal")
+        p = self._filters[0].filter_vec(device_t_s, palm)
+        if self._follow:
+            lever = VIRTUAL_POINT_MM
+            dp = self._filters[1].filter_vec(
+                device_t_s, (palm[0] + lever * d[0], palm[1] + lever * d[1], palm[2] + lever * d[2])
+            )
+            np_ = self._filters[2].filter_vec(
+                device_t_s, (palm[0] + lever * n[0], palm[1] + lever * n[1], palm[2] + lever * n[2])
+            )
+            inv = 1.0 / lever
+            direction = ((dp[0] - p[0]) * inv, (dp[1] - p[1]) * inv, (dp[2] - p[2]) * inv)
+            normal = ((np_[0] - p[0]) * inv, (np_[1] - p[1]) * inv, (np_[2] - p[2]) * inv)
+        else:
+            direction = normal = _ZERO
+
+        if self._needs_anchor:
+            return self._capture_anchor(p, direction, normal, now)
+
+        raw = self._position(p)
+        r_des = self._orientation(direction, normal) if self._follow else self._r_anchor
+        x_ok, clamped = self._workspace.clamp_vec(raw)
+        if self._reachable is not None:
+            rv = _nearest_equivalent(_mat_to_rv(r_des), self._rv_cmd)
+            if self._reachable((x_ok[0], x_ok[1], x_ok[2], rv[0], rv[1], rv[2])):
+                self._last_ok = (x_ok, r_des)
+            else:
+                clamped = True
+                x_ok, r_des = self._last_ok or (self._x_cmd, self._r_cmd)
+        if clamped:
+            if self._pinned_since is None:
+                self._pinned_since = now
+        else:
+            self._pinned_since = None
+        limited = self._limit(x_ok, r_des, now)
+        return MappedTarget(
+            pose=self._emit(),
+            raw_position=raw,
+            clamped=clamped,
+            pinned_since=self._pinned_since,
+            engaged_anchor=False,
+            limited=limited,
+        )
+
+    # -- stages ----------------------------------------------------------------------------
+
+    def _capture_anchor(self, p: Vec3, direction: Vec3, normal: Vec3, now: float) -> MappedTarget:
+        self._needs_anchor = False
+        self._p_anchor = p
+        self._mb_anchor = None
+        if self._follow:
+            basis = _palm_basis(direction, normal)
+            if basis is not None:
+                mb = _mul(self._m, basis)
+                self._mb_anchor = mb
+            self._ry_anchor = _palm_roll_yaw(direction, normal)
+        self._now = now
+        self._last_pose = self._engage_pose
+        return MappedTarget(
+            pose=self._engage_pose,
+            raw_position=self._position(p),
+            clamped=False,
+            pinned_since=None,
+            engaged_anchor=True,
+        )
+
+    def _position(self, p: Vec3) -> Vec3:
+        if self.params.mode == "relative":
+            a = self._p_anchor
+            off = _apply(self._m, (p[0] - a[0], p[1] - a[1], p[2] - a[2]))
+            k = self._gain_m
+            x = self._x_anchor
+            return (x[0] + k * off[0], x[1] + k * off[1], x[2] + k * off[2])
+        q = _apply(self._abs_m, p)
+        t = self._abs_t
+        return (q[0] + t[0], q[1] + t[1], q[2] + t[2])
+
+    def _orientation(self, direction: Vec3, normal: Vec3) -> Mat:
+        if self.params.orientation == "roll_yaw":
+            roll, yaw = _palm_roll_yaw(direction, normal)
+            d_roll = _wrap(roll - self._ry_anchor[0])
+            d_yaw = _wrap(yaw - self._ry_anchor[1])
+            ra, ya = self._roll_axis, self._yaw_axis
+            delta = _mul(
+                _rv_to_mat((ya[0] * d_yaw, ya[1] * d_yaw, ya[2] * d_yaw)),
+                _rv_to_mat((ra[0] * d_roll, ra[1] * d_roll, ra[2] * d_roll)),
+            )
+        else:
+            basis = _palm_basis(direction, normal)
+            if basis is None:
+                return self._r_anchor
+            mb = _mul(self._m, basis)
+            if self._mb_anchor is None:  # the anchor palm was degenerate: anchor on this one
+                self._mb_anchor = mb
+                return self._r_anchor
+            delta = _mul_t(mb, self._mb_anchor)  # (M B)(M B0)^T
+        w = _mat_to_rv(delta)
+        lx, ly, lz = self._orient_limits
+        c = (min(max(w[0], -lx), lx), min(max(w[1], -ly), ly), min(max(w[2], -lz), lz))
+        if c != w:
+            delta = _rv_to_mat(c)
+        return _mul(delta, self._r_anchor)
+
+    def _limit(self, x_target: Vec3, r_target: Mat, now: float) -> bool:
+        """Advance the commanded pose toward the target under the motion limits; True when
+        the result differs from the target."""
+        lim = self._limits
+        prev_now = self._now
+        self._now = now
+        if prev_now is None or not now > prev_now:
+            return self._x_cmd != x_target or self._r_cmd != r_target
+        dt = now - prev_now
+        if dt > lim.max_step_s:
+            dt = lim.max_step_s
+            self._v = self._w = _ZERO
+        xp = self._x_cmd
+        err = (x_target[0] - xp[0], x_target[1] - xp[1], x_target[2] - xp[2])
+        v = _limit_vector(err, self._v, dt, lim.max_linear_speed, lim.max_linear_accel)
+        x_new = (xp[0] + v[0] * dt, xp[1] + v[1] * dt, xp[2] + v[2] * dt)
+        if self._workspace.contains_vec(xp):
+            x_new, _ = self._workspace.clamp_vec(x_new)
+        inv = 1.0 / dt
+        self._v = ((x_new[0] - xp[0]) * inv, (x_new[1] - xp[1]) * inv, (x_new[2] - xp[2]) * inv)
+        self._x_cmd = x_new
+
+        rot_err = _mat_to_rv(_mul_t(r_target, self._r_cmd))
+        w = _limit_vector(rot_err, self._w, dt, lim.max_angular_speed, lim.max_angular_accel)
+        self._w = w
+        step = (w[0] * dt, w[1] * dt, w[2] * dt)
+        self._r_cmd = _mul(_rv_to_mat(step), self._r_cmd)
+        off = _norm((x_new[0] - x_target[0], x_new[1] - x_target[1], x_new[2] - x_target[2]))
+        turn = _norm((rot_err[0] - step[0], rot_err[1] - step[1], rot_err[2] - step[2]))
+        return off > 1e-12 or turn > 1e-12
+
+    def _emit(self) -> Pose:
+        rv = _nearest_equivalent(_mat_to_rv(self._r_cmd), self._rv_cmd)
+        self._rv_cmd = rv
+        x = self._x_cmd
+        pose: Pose = (x[0], x[1], x[2], rv[0], rv[1], rv[2])
+        self._last_pose = pose
+        return pose
+
+
+class _VecFilter(Protocol):
+    def filter_vec(self, t_s: float, p: Vec3) -> Vec3: ...
+
+    def reset(self) -> None: ...
+
+
+def _make_vec_filter(kind: FilterKind, params: dict[str, Any]) -> _VecFilter:
+    f = make_filter(kind, **params)
+    if not hasattr(f, "filter_vec"):
+        raise TypeError(f"filter {kind!r} has no float fast path")
+    return f  # type: ignore[return-value]
