@@ -44,6 +44,7 @@ import contextlib
 import dataclasses
 import ipaddress
 import math
+import socket
 import sys
 import time
 from collections import deque
@@ -612,6 +613,8 @@ class _Reading:
     q: tuple[float, ...]
 
 
+RTDE_PORT: Final = 30004
+_PROBE_TIMEOUT_S: Final = 3.0
 _RECEIVE_VARIABLES: Final = [
     "timestamp",
     "actual_TCP_pose",
@@ -639,6 +642,18 @@ class _RtdeArm:
 
         from teleop.arms.ur import classify_runtime_error
 
+        # Probe the RTDE port first: a clear message and a bounded wait for a wrong or
+        # unreachable address (ur_rtde would print its own line to stderr and may hang).
+        try:
+            with socket.create_connection((self.host, RTDE_PORT), timeout=_PROBE_TIMEOUT_S):
+                pass
+        except OSError as exc:
+            reason = exc.strerror or str(exc) or type(exc).__name__
+            raise ArmConnectionError(
+                self.arm,
+                f"cannot reach the controller at {self.host}:{RTDE_PORT} (RTDE): {reason}; "
+                f"check settings arms.{self.arm}.host and that the controller is on",
+            ) from None
         try:
             self._receive = rtde_receive.RTDEReceiveInterface(
                 self.host, self.frequency, list(_RECEIVE_VARIABLES)
@@ -700,18 +715,34 @@ class _RtdeArm:
                 f"(TCP now at {_fmt(reading.pose[:3])} m)",
             )
 
-    def disconnect(self) -> None:
+    def release(self) -> tuple[Any, Any]:
+        """Hand over the (control, receive) objects for teardown; the arm is unusable after."""
         control, receive = self._control, self._receive
         self._control = None
         self._receive = None
-        for method in (
-            getattr(control, "stopScript", None),
-            getattr(control, "disconnect", None),
-            getattr(receive, "disconnect", None),
-        ):
-            if method is not None:
-                with contextlib.suppress(Exception):
-                    method()
+        return control, receive
+
+    def disconnect(self) -> None:
+        """Stop the control script and close both interfaces. Idempotent; never raises."""
+        control, receive = self.release()
+        _close_control(control)
+        _close_receive(receive)
+
+
+def _close_control(control: Any) -> None:
+    """``stopScript`` then ``disconnect``; never raises (ur_rtde's disconnect takes ~0.5 s)."""
+    for name in ("stopScript", "disconnect"):
+        method = getattr(control, name, None)
+        if method is not None:
+            with contextlib.suppress(Exception):
+                method()
+
+
+def _close_receive(receive: Any) -> None:
+    method = getattr(receive, "disconnect", None)
+    if method is not None:
+        with contextlib.suppress(Exception):
+            method()
 
 
 def _fmt(values: Sequence[float], digits: int = 3) -> str:
@@ -742,8 +773,15 @@ class _ArmLink:
             raise
 
     async def close(self) -> None:
+        """Close both interfaces at once (each of ur_rtde's disconnects blocks ~0.5 s): the
+        control one on the arm's thread, the receive one on a helper thread. Never raises."""
         with contextlib.suppress(Exception):
-            await self.call(self.rtde.disconnect)
+            control, receive = await self.call(self.rtde.release)
+            await asyncio.gather(
+                self.call(_close_control, control),
+                asyncio.to_thread(_close_receive, receive),
+                return_exceptions=True,
+            )
         self.executor.shutdown(wait=True)
 
 
@@ -1163,8 +1201,7 @@ async def calibrate(
         client_task.cancel()
         with contextlib.suppress(BaseException):
             await client_task
-        for link in links.values():
-            await link.close()
+        await asyncio.gather(*(link.close() for link in links.values()))
 
 
 def _load_settings(config: str | None) -> Settings:

@@ -457,11 +457,15 @@ class MarkerOperator:
         await self._disconnect_all()
 
     async def _disconnect_all(self) -> None:
+        receivers = []
         for state in self._arms.values():
-            receive, state.receive = state.receive, None
-            if receive is not None:
-                with contextlib.suppress(Exception):
-                    await asyncio.to_thread(receive.disconnect)
+            if state.receive is not None:
+                receivers.append(state.receive)
+                state.receive = None
+        # ur_rtde's disconnect blocks ~0.5 s: close them all at once.
+        await asyncio.gather(
+            *(asyncio.to_thread(r.disconnect) for r in receivers), return_exceptions=True
+        )
 
     async def __aenter__(self) -> MarkerOperator:
         await self.start()
