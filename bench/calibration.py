@@ -4,7 +4,9 @@ Times one full call (input checks, solve, diagnostics, result object) on realist
 palm positions on markers spread over a 300 mm cube 200 mm above the device, robot points
 from a random similarity plus 1 mm of noise. N = 2 takes the mount-prior path, N >= 3 the
 full Umeyama/Horn solve. Reported value: the median over repeats of the mean time per call
-in a ``timeit`` loop. Goal (DESIGN.md): <= 20 us for N <= 10 (the paper: 0.15 ms).
+in a ``timeit`` loop (each row also carries the minimum, ``"min"``). Goal (DESIGN.md): <= 20 us
+for N <= 10 (the paper: 0.15 ms). Run it on an otherwise idle machine: on the shared 2-core box
+another busy process doubles every figure.
 
 Run: ``python -m bench.calibration`` (``--quick`` for fewer repeats).
 """
@@ -49,21 +51,24 @@ def _pairs(n: int, seed: int = 0) -> tuple[NDArray[np.float64], NDArray[np.float
     return leap, robot
 
 
-def time_fit_us(n: int, *, repeats: int, number: int) -> float:
-    """Median over ``repeats`` of the mean wall time of one ``fit_similarity`` call, in us."""
+def time_fit_us(n: int, *, repeats: int, number: int) -> tuple[float, float]:
+    """Median and minimum over ``repeats`` of the mean wall time of one ``fit_similarity``
+    call, in us (the minimum shows what the code costs when nothing else competes for the
+    CPU; the median is the figure judged against the goal)."""
     leap, robot = _pairs(n)
-    fit_similarity(leap, robot)  # warm up (and fail loudly if the data were rejected)
+    fit_similarity(leap, robot)  # fail loudly if the data were rejected
+    timeit.repeat(lambda: fit_similarity(leap, robot), repeat=3, number=number)  # warm up
     times = timeit.repeat(lambda: fit_similarity(leap, robot), repeat=repeats, number=number)
-    return statistics.median(times) / number * 1e6
+    return statistics.median(times) / number * 1e6, min(times) / number * 1e6
 
 
 def run(quick: bool) -> list[dict[str, object]]:
     """One row per N: ``{"name", "value" (us), "unit", "goal", "ok"}`` (``ok`` None for
     N > 10, which has no goal)."""
-    repeats, number = (15, 200) if quick else (101, 500)
+    repeats, number = (21, 300) if quick else (101, 500)
     rows: list[dict[str, object]] = []
     for n in SIZES:
-        value = time_fit_us(n, repeats=repeats, number=number)
+        value, best = time_fit_us(n, repeats=repeats, number=number)
         has_goal = n <= 10
         rows.append(
             {
@@ -72,6 +77,7 @@ def run(quick: bool) -> list[dict[str, object]]:
                 "unit": "µs",
                 "goal": f"<= {GOAL_US:g} µs" if has_goal else "",
                 "ok": (value <= GOAL_US) if has_goal else None,
+                "min": round(best, 2),
             }
         )
     return rows
@@ -83,7 +89,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = run(quick="--quick" in args)
     for row in rows:
         mark = {True: "ok  ", False: "MISS", None: "    "}[row["ok"]]  # type: ignore[index]
-        print(f"{mark} {row['name']:<28} {row['value']:>8} {row['unit']:<3} {row['goal']}")
+        print(
+            f"{mark} {row['name']:<28} {row['value']:>8} {row['unit']:<3} {row['goal']:<10}"
+            f" (min {row['min']} {row['unit']})"
+        )
     return 0 if all(row["ok"] is not False for row in rows) else 1
 
 
