@@ -79,6 +79,7 @@ class Engine:
             if self.watchdog.take_reanchor(arm):
                 self._engaged[arm] = False
             if not self.watchdog.accepts_targets(arm):
+                self.grips[arm].hold()  # the gripper keeps its state while not running
                 continue
             slot = assigned.get(arm)
             if slot is None:

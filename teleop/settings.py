@@ -97,7 +97,7 @@ class ArmSettings(_Model):
     servo_rate_hz: Annotated[float, Field(ge=10, le=1000, allow_inf_nan=False)] = 500.0
     lookahead_s: Annotated[float, Field(ge=0.03, le=0.2, allow_inf_nan=False)] = 0.03
     servo_gain: Annotated[float, Field(ge=100, le=2000, allow_inf_nan=False)] = 800.0
-    watchdog_min_hz: Annotated[float, Field(ge=1, le=500, allow_inf_nan=False)] = 25.0
+    watchdog_min_hz: Annotated[float, Field(ge=1, le=500, allow_inf_nan=False)] = 10.0
     telemetry_stale_s: Annotated[float, Field(gt=0, le=5, allow_inf_nan=False)] = 0.1
     reconnect_initial_s: PositiveFloat = 0.2
     reconnect_max_s: PositiveFloat = 2.0

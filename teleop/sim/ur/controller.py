@@ -133,6 +133,10 @@ class ControllerState:
     watchdog_hz: float = 0.0
     last_watchdog_input_ns: int = 0  # monotonic ns when the last U updating it took effect
     last_watchdog_received_ns: int = 0  # monotonic ns when that U arrived
+    # Silence counted in controller time: a stall of the simulator's own process (the host is
+    # busy) is counted as at most two cycles, so only the client's silence trips the watchdog.
+    watchdog_silent_ns: int = 0
+    last_step_ns: int = 0
     std_do: int = 0
     conf_do: int = 0
     tool_do: int = 0
@@ -206,6 +210,7 @@ class Controller:
                 if index == st.reg_offset_int:
                     st.last_watchdog_input_ns = effective_ns
                     st.last_watchdog_received_ns = received_ns
+                    st.watchdog_silent_ns = 0
             elif name.startswith("input_double_register_"):
                 assert isinstance(value, float)
                 self.double_in[int(name[22:])] = value
@@ -323,8 +328,11 @@ class Controller:
         self._now = now
         self._now_ns = now_ns
         st = self.state
+        elapsed_ns = now_ns - st.last_step_ns if st.last_step_ns else 0
+        st.last_step_ns = now_ns
         if st.runtime_state == RUNTIME_PLAYING:
-            silent_ns = now_ns - st.last_watchdog_input_ns
+            st.watchdog_silent_ns += min(elapsed_ns, int(2e9 * self.dt))
+            silent_ns = min(now_ns - st.last_watchdog_input_ns, st.watchdog_silent_ns)
             if st.watchdog_hz > 0.0 and silent_ns > 1e9 / st.watchdog_hz:
                 self._events(
                     "watchdog",
@@ -452,6 +460,7 @@ class Controller:
             frequency = self._in_double(0)
             st.watchdog_hz = frequency if frequency > 0 else 0.0
             st.last_watchdog_input_ns = self._now_ns
+            st.watchdog_silent_ns = 0
             self._events("watchdog_set", {"min_frequency": st.watchdog_hz})
             return False
         if cmd == 255:
