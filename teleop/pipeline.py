@@ -61,22 +61,42 @@ class IKReachability:
     """Joint-limit check of a target by inverse kinematics, warm-started from the last solution.
 
     Consecutive targets are close (motion limits), so seeding with the previous solution
-    converges in one or two iterations and stays on the same branch as the arm.
+    converges in one or two iterations and stays on the same branch as the arm. A target within
+    ``reuse_m`` / ``reuse_rad`` of the last verified one is accepted without solving again:
+    the workspace sphere keeps a margin of several centimetres inside the arm's reach, so
+    reachability cannot change within that distance.
     """
 
-    def __init__(self, seed: kinematics.Joints = kinematics.HOME_Q) -> None:
+    def __init__(
+        self,
+        seed: kinematics.Joints = kinematics.HOME_Q,
+        *,
+        reuse_m: float = 0.005,
+        reuse_rad: float = 0.05,
+    ) -> None:
         self._home = seed
         self._seed = seed
+        self._verified: Pose | None = None
+        self._reuse_m2 = reuse_m * reuse_m
+        self._reuse_rad2 = reuse_rad * reuse_rad
 
     def __call__(self, pose: Pose) -> bool:
+        last = self._verified
+        if last is not None:
+            d2 = sum((a - b) ** 2 for a, b in zip(pose[:3], last[:3], strict=True))
+            r2 = sum((a - b) ** 2 for a, b in zip(pose[3:], last[3:], strict=True))
+            if d2 <= self._reuse_m2 and r2 <= self._reuse_rad2:
+                return True
         q = kinematics.inverse(
-            pose, self._seed, position_tolerance=1e-4, orientation_tolerance=1e-3, max_iterations=20
+            pose, self._seed, position_tolerance=1e-4, orientation_tolerance=1e-3,
+            max_iterations=20,
         )
         if q is None:  # maybe the warm start went astray: one try from home
             q = kinematics.inverse(pose, self._home)
         if q is None:
             return False
         self._seed = q
+        self._verified = pose
         return True
 
 

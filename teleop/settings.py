@@ -60,7 +60,8 @@ class WorkspaceSettings(_Model):
     box_min: Vector3 = (-0.4, 0.1, 0.0)
     box_max: Vector3 = (0.4, 0.7, 0.5)
     reach_center: Vector3 = (0.0, 0.0, 0.15185)
-    reach_radius: PositiveFloat = 0.5
+    # UR3e reach is 0.5 m from the shoulder; keep a margin so every target is solvable.
+    reach_radius: PositiveFloat = 0.45
 
     @model_validator(mode="after")
     def _check(self) -> WorkspaceSettings:
