@@ -114,7 +114,10 @@ def build_engine(settings: Settings, calibrations: dict[ArmName, Similarity | No
         },
         grips={
             arm: GripDetector(
-                close_at=s.grab_close_at, open_at=s.grab_open_at, min_confidence=s.min_confidence
+                close_at=s.grab_close_at,
+                open_at=s.grab_open_at,
+                min_confidence=s.min_confidence,
+                debounce_s=s.grip_debounce_s,
             )
             for arm in ARM_NAMES
         },
@@ -124,6 +127,7 @@ def build_engine(settings: Settings, calibrations: dict[ArmName, Similarity | No
                 resume_hold_s=s.resume_hold_s,
                 still_speed_mm_s=s.still_speed_mm_s,
                 min_confidence=s.min_confidence,
+                debounce_s=s.grip_debounce_s,
             )
         ),
         watchdog=Watchdog(
@@ -132,6 +136,7 @@ def build_engine(settings: Settings, calibrations: dict[ArmName, Similarity | No
                 clamp_timeout_s=s.clamp_timeout_s,
                 freeze_scope=s.freeze_scope,
                 min_confidence=s.min_confidence,
+                debounce_s=s.grip_debounce_s,
             )
         ),
         assigner=HandAssigner(),

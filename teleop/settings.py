@@ -141,6 +141,7 @@ class SafetySettings(_Model):
     still_speed_mm_s: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = 60.0
     grab_close_at: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.8
     grab_open_at: Annotated[float, Field(ge=0, lt=1, allow_inf_nan=False)] = 0.2
+    grip_debounce_s: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.05
 
     @model_validator(mode="after")
     def _check(self) -> SafetySettings:

@@ -188,6 +188,10 @@ class Watchdog:
         self._last_valid: dict[ArmName, float | None] = {arm: None for arm in ARM_NAMES}
         self._tracking_up = True
         self._link_up: dict[ArmName, bool] = {arm: True for arm in ARM_NAMES}
+        # An arm whose link never came up is not "lost": failing to connect at start freezes
+        # (waiting for the arm) instead of latching a halt.
+        self._ever_up: dict[ArmName, bool] = {arm: False for arm in ARM_NAMES}
+        self._ever_reported: dict[ArmName, bool] = {arm: False for arm in ARM_NAMES}
         self._mode: dict[ArmName, int | None] = {arm: None for arm in ARM_NAMES}
         self._pinned_since: dict[ArmName, float | None] = {arm: None for arm in ARM_NAMES}
         self._run_since: dict[ArmName, float] = {arm: self._now for arm in ARM_NAMES}
@@ -326,6 +330,8 @@ class Watchdog:
             raise ValueError(f"safety_mode of arm {arm} must be an int, got {safety_mode!r}")
         previous = self._mode[arm]
         self._mode[arm] = safety_mode
+        self._ever_reported[arm] = True
+        self._ever_up[arm] = True  # telemetry implies the link is up
         if safety_mode in self.params.stopping_safety_modes and safety_mode != previous:
             self._latch_protective(
                 f"{arm} controller reports safety mode {safety_mode_name(safety_mode)}"
@@ -342,7 +348,9 @@ class Watchdog:
         """An arm's RTDE link went down (both arms halt) or came back (they stay halted)."""
         t = self._advance(now)
         arm = self._arm(arm)
-        if not up and self._link_up[arm]:
+        if not up and not self._ever_up[arm]:
+            self._link_up[arm] = False  # never connected yet: FREEZE (waiting), not HALT
+        elif not up and self._link_up[arm]:
             self._link_up[arm] = False
             self._mode[arm] = None  # its telemetry is stale; wait for a fresh report
             other: ArmName = "right" if arm == "left" else "left"
@@ -353,6 +361,7 @@ class Watchdog:
             )
         elif up:
             self._link_up[arm] = True
+            self._ever_up[arm] = True
         return self._commit(t, "")
 
     def on_fault(self, cause: str, now: float) -> list[Transition]:
@@ -516,7 +525,12 @@ class Watchdog:
             last = self._last_valid[a]
             if last is not None and t - last > p.occlusion_timeout_s:
                 return f"{a} hand: no valid frame for more than {p.occlusion_timeout_s:g} s"
-        return self._mode_problem(arm)
+        problem = self._mode_problem(arm)
+        if problem is None and p.require_safety_mode:
+            for a in ARM_NAMES:  # a bimanual task starts only when both arms have reported
+                if a != arm and not self._ever_reported[a]:
+                    return "waiting for both arms"
+        return problem
 
     def _derive(self, arm: ArmName, t: float) -> tuple[SafetyState, str]:
         if self._protective is not None:

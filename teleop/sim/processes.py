@@ -59,6 +59,7 @@ class SimProcess:
         fd = self.proc.stdout.fileno()
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
+                self.stop()
                 raise RuntimeError(
                     f"{self.name} simulator exited with {self.proc.returncode} "
                     f"before it was ready (args: {' '.join(self.args)})"

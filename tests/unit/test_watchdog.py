@@ -93,10 +93,11 @@ def test_engages_only_with_both_hands_and_normal_controllers() -> None:
     assert wd.on_frame(BOTH, 0.01) == []
     assert wd.cause("left") == "waiting for the left controller's safety mode"
     wd.on_robot_safety("left", SAFETY_MODE_NORMAL, 0.02)
-    assert states(wd) == (RUN, FREEZE)
+    assert states(wd) == (FREEZE, FREEZE), "a bimanual task does not start on one arm"
+    assert wd.cause("left") == "waiting for both arms"
     assert wd.cause("right") == "waiting for the right controller's safety mode"
     out = wd.on_robot_safety("right", SAFETY_MODE_REDUCED, 0.03)
-    assert moves(out) == [("right", "FREEZE", "RUN")]
+    assert moves(out) == [("left", "FREEZE", "RUN"), ("right", "FREEZE", "RUN")]
     assert wd.take_reanchor("left") and wd.take_reanchor("right")
     assert not wd.take_reanchor("left"), "the re-anchor flag is taken once"
     assert wd.accepts_targets("left") and wd.arm_action("right") == "stream"
@@ -760,3 +761,19 @@ class WatchdogMachine(RuleBasedStateMachine):
 
 TestWatchdogMachine = WatchdogMachine.TestCase
 TestWatchdogMachine.settings = settings(max_examples=200, stateful_step_count=50, deadline=None)
+
+
+def test_arm_that_never_connected_freezes_instead_of_halting() -> None:
+    """Failing to connect at start is not a lost link: both arms wait in FREEZE, no halt latch."""
+    wd = Watchdog()
+    wd.on_frame(BOTH, 0.0)
+    wd.on_arm_link("right", False, 0.01)
+    wd.on_robot_safety("left", SAFETY_MODE_NORMAL, 0.02)
+    assert states(wd) == (FREEZE, FREEZE)
+    assert wd.cause("right") == "right arm link down"
+    wd.on_arm_link("right", True, 0.03)
+    out = wd.on_robot_safety("right", SAFETY_MODE_NORMAL, 0.04)
+    assert states(wd) == (RUN, RUN), "no resume needed after a first connection"
+    assert {m[0] for m in moves(out)} == {"left", "right"}
+    wd.on_arm_link("right", False, 0.05)
+    assert states(wd) == (HALT, HALT), "losing an established link halts both arms"
