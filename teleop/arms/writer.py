@@ -152,16 +152,20 @@ class ArmWriter:
 
     def _run(self) -> None:
         delay = self._reconnect_initial_s
+        down_reported = False  # report a failing link once per outage, not once per retry
         try:
             while not self._stopping.is_set():
                 try:
                     self.driver.connect()
                 except ArmError as exc:
-                    self._post(self._on_link, self.name, False, str(exc))
+                    if not down_reported:
+                        down_reported = True
+                        self._post(self._on_link, self.name, False, str(exc))
                     self._stopping.wait(delay)
                     delay = min(delay * 2.0, self._reconnect_max_s)
                     continue
                 delay = self._reconnect_initial_s
+                down_reported = False
                 self.connected = True
                 self.stats.connects += 1
                 with self._lock:
@@ -174,6 +178,7 @@ class ArmWriter:
                     # the robot-side watchdog, the pendant, another program): treat it as a lost
                     # link, so the other arm halts and this one reconnects and waits for re-arm.
                     self.stats.link_losses += 1
+                    down_reported = True
                     self._post(self._on_link, self.name, False, str(exc))
                 finally:
                     self.connected = False
