@@ -127,7 +127,6 @@ def build_engine(settings: Settings, calibrations: dict[ArmName, Similarity | No
                 resume_hold_s=s.resume_hold_s,
                 still_speed_mm_s=s.still_speed_mm_s,
                 min_confidence=s.min_confidence,
-                debounce_s=s.grip_debounce_s,
             )
         ),
         watchdog=Watchdog(
@@ -136,7 +135,6 @@ def build_engine(settings: Settings, calibrations: dict[ArmName, Similarity | No
                 clamp_timeout_s=s.clamp_timeout_s,
                 freeze_scope=s.freeze_scope,
                 min_confidence=s.min_confidence,
-                debounce_s=s.grip_debounce_s,
             )
         ),
         assigner=HandAssigner(),
