@@ -1,0 +1,1015 @@
+"""Benchmark: the whole daemon against the simulators, as it runs in production.
+
+Every scenario starts, as child processes, the tracking-service simulator (ephemeral port,
+``--record``: id and send time of every frame) and one UR controller simulator per arm on
+127.0.0.91..98 (``--record``: every RTDE command with its receive time), then runs the real
+`teleop.service.Service` in this process on uvloop (as ``teleop run`` does), with the real
+ur_rtde library, recording on and grippers off. The simulators are separate processes, so
+this process's CPU time is the daemon's own (including ur_rtde's and the recorder's threads).
+
+Scenarios (``quick`` / full durations of the measured window after a warm-up):
+
+* ``60``, ``120``, ``1000``: sinusoid input at 60, 120 and 1000 Hz.
+  - control-loop latency: frame received -> its set-point sent (``service.metrics.latency_ms``,
+    both arms pooled), p50/p99/max;
+  - wire-to-wire latency: the tracking simulator's send time of a frame -> the controller
+    simulator's first receipt of the set-point derived from it. Join: ``/<arm>/setpoint`` of
+    the session (frame id, pose) -> controller record by exact pose (first servoL receipt with
+    that pose at or after the frame was sent) and -> tracking record by frame id. Set-points
+    whose pose equals the arm's previous set-point are left out (ambiguous);
+  - inter-arm skew (``service.metrics.skew_ms``): |sent_right - sent_left| for the same frame;
+  - servo period jitter: `WriterStats.lateness_ns` (scheduled sends against their deadline);
+  - at 120 Hz: CPU of this process over the window (30 s, quick 10 s), then the event-loop
+    lag probe (lateness of ``asyncio.sleep(0.001)`` in the daemon's loop) with both writers
+    streaming, then again after both writers were stopped (their threads and ur_rtde's
+    receive threads gone; frames are still received, mapped and recorded);
+  - at 1000 Hz: RSS of this process after the warm-up and after 5 min (quick 20 s).
+* ``ours`` and ``paper``: the same ``jabs`` input at 60 Hz (the paper's Leap rate), with the
+  shipped settings and with the paper's pipeline (5-sample moving average; set-points at
+  10 Hz), analysed by the toolkit (`load_session` + `analyze`): response time (hand onset ->
+  simulated TCP onset) and the end-to-end lag (speed cross-correlation of TCP behind hand).
+
+The paper's 10 Hz set-points: the writer sends every new target at once, so
+``servo_rate_hz = 10`` alone would still send a new set-point for each 60 Hz frame. The
+benchmark therefore packetises: each writer's ``set_target`` is wrapped so the newest target
+is handed over only on a 10 Hz tick (both arms on the same tick), and the writer streams it
+until the next. The link itself stays at the controller rate: the simulator's servo model
+ignores servoL's ``time`` argument (the arm tracks the newest target with a first-order lag),
+so a 10 Hz packet and a 500 Hz stream repeating it move the simulated arm alike, whereas a
+10 Hz RTDE link would also cut the telemetry -- the measurement -- to 10 Hz (its 100 ms gaps
+exceed the toolkit's ``max_gap_s``), biasing the baseline's measured response.
+
+Filter lag/jitter and the calibration solve are the ``filters`` and ``calibration`` modules of
+the same ``python -m bench`` run.
+
+Run: ``python -m bench.pipeline [--quick] [--only 60,120,1000,ours,paper,ours-sweep,paper-sweep]
+[--keep DIR]``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import bisect
+import gc
+import json
+import math
+import re
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.common import (
+    CpuMeter,
+    Row,
+    load_average,
+    loop_lag_ms,
+    progress,
+    ratio,
+    row,
+    rss_bytes,
+    summarize,
+)
+from teleop.arms.base import Target
+from teleop.arms.writer import ArmWriter
+from teleop.frames import ARM_NAMES, ArmName
+from teleop.logs import configure_logging
+from teleop.service import Service
+from teleop.settings import Settings
+from teleop.sim.processes import SimProcess
+
+ADDRESS_PAIRS: tuple[tuple[str, str], ...] = (
+    ("127.0.0.91", "127.0.0.92"),
+    ("127.0.0.93", "127.0.0.94"),
+    ("127.0.0.95", "127.0.0.96"),
+    ("127.0.0.97", "127.0.0.98"),
+)
+PAPER_PACKET_HZ = 10.0
+PAPER = {"response_ms": 178.0, "latency_mean_ms": 21.0, "latency_max_ms": 50.0}
+
+# DESIGN.md performance budget
+LATENCY_P99_MS = 1.0
+LATENCY_MAX_MS = 5.0
+SKEW_P99_MS = 1.0
+JITTER_P99_MS = 0.5
+LOOP_LAG_P99_MS = 0.5
+CPU_120_PERCENT = 5.0
+RESPONSE_MS = 60.0
+CONTROLLER_HZ = 500.0
+RSS_SLOPE_MB_PER_MIN = 1.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One daemon run: input rate and motion, how long to measure, what to measure."""
+
+    key: str
+    rate_hz: float
+    motion: str
+    warmup_s: float
+    window_s: float
+    hold_s: float = 0.0  # keep running after the window (RSS)
+    probe_s: float = 0.0  # loop-lag probe duration, with and then without the writers
+    cpu: bool = False
+    rss: bool = False
+    paper: bool = False
+    analyze: bool = False
+
+
+def scenarios(quick: bool) -> list[Scenario]:
+    """The runs, in order (quick: short windows)."""
+    if quick:
+        return [
+            Scenario("60", 60.0, "sinusoid", 1.5, 5.0),
+            Scenario("120", 120.0, "sinusoid", 1.5, 10.0, probe_s=3.0, cpu=True),
+            Scenario("1000", 1000.0, "sinusoid", 2.0, 8.0, hold_s=12.0, rss=True),
+            Scenario("ours", 60.0, "jabs", 0.5, 10.4, analyze=True),
+            Scenario("paper", 60.0, "jabs", 0.5, 10.4, paper=True, analyze=True),
+            Scenario("ours-sweep", 60.0, "sweep", 0.5, 6.0, analyze=True),
+            Scenario("paper-sweep", 60.0, "sweep", 0.5, 6.0, paper=True, analyze=True),
+        ]
+    return [
+        Scenario("60", 60.0, "sinusoid", 2.0, 20.0),
+        Scenario("120", 120.0, "sinusoid", 2.0, 30.0, probe_s=10.0, cpu=True),
+        Scenario("1000", 1000.0, "sinusoid", 3.0, 20.0, hold_s=280.0, rss=True),
+        Scenario("ours", 60.0, "jabs", 0.5, 26.0, analyze=True),
+        Scenario("paper", 60.0, "jabs", 0.5, 26.0, paper=True, analyze=True),
+        Scenario("ours-sweep", 60.0, "sweep", 0.5, 16.0, analyze=True),
+        Scenario("paper-sweep", 60.0, "sweep", 0.5, 16.0, paper=True, analyze=True),
+    ]
+
+
+@dataclass
+class RunResult:
+    """What one scenario measured."""
+
+    scenario: Scenario
+    latency_ms: list[float] = field(default_factory=list)
+    skew_ms: list[float] = field(default_factory=list)
+    lateness_ms: list[float] = field(default_factory=list)
+    servo_hz: dict[str, float] = field(default_factory=dict)
+    frames: int = 0
+    frames_sent: int = 0
+    intake_dropped: int = 0
+    cpu_percent: float = math.nan
+    sims_cpu_percent: list[float] = field(default_factory=list)
+    lag_with_ms: list[float] = field(default_factory=list)
+    lag_without_ms: list[float] = field(default_factory=list)
+    rss: list[tuple[float, int]] = field(default_factory=list)  # (s since window start, bytes)
+    wire_ms: list[float] = field(default_factory=list)
+    to_writer_ms: list[float] = field(default_factory=list)  # frame received -> handed over
+    writer_ms: list[float] = field(default_factory=list)  # handed over -> set-point sent
+    wire_skipped: int = 0
+    wire_unmatched: int = 0
+    response_ms: list[float] = field(default_factory=list)
+    e2e_lag_ms: dict[str, float] = field(default_factory=dict)  # TCP behind hand
+    target_lag_ms: dict[str, float] = field(default_factory=dict)  # mapped target behind hand
+    floor_ms: float = math.nan  # servo model alone
+    floor_limited_ms: float = math.nan  # motion limits + servo model
+    window_ns: tuple[int, int] = (0, 0)
+    recorder_dropped: int = 0
+    load: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+# -- the paper's 10 Hz packetisation -----------------------------------------------------------
+
+
+class Packetiser:
+    """Hands each writer its newest target only on a fixed-rate tick (the paper's 10 Hz
+    command packets); between ticks the writer keeps streaming the previous one."""
+
+    def __init__(self, writers: dict[ArmName, ArmWriter], rate_hz: float) -> None:
+        self.period_s = 1.0 / rate_hz
+        self._forward: dict[str, Callable[[Target], None]] = {}
+        self._pending: dict[str, Target] = {}
+        for arm, writer in writers.items():
+            self._forward[arm] = writer.set_target
+            writer.set_target = self._holder(arm)  # type: ignore[method-assign,assignment]
+
+    def _holder(self, arm: str) -> Callable[[Target], None]:
+        def hold(target: Target) -> None:
+            self._pending[arm] = target
+
+        return hold
+
+    async def run(self) -> None:
+        """Forward the pending targets every period until cancelled."""
+        loop = asyncio.get_running_loop()
+        tick = loop.time()
+        while True:
+            tick += self.period_s
+            await asyncio.sleep(max(0.0, tick - loop.time()))
+            for arm, target in self._pending.items():
+                self._forward[arm](target)
+            self._pending.clear()
+
+
+# -- one run ----------------------------------------------------------------------------------
+
+
+def scenario_settings(sc: Scenario, url: str, hosts: Sequence[str], workdir: Path) -> Settings:
+    """The shipped defaults, pointed at the simulators and the work directory; the paper's
+    filter for the baseline."""
+    data: dict[str, Any] = Settings().model_dump(mode="json")
+    data["tracking"]["url"] = url
+    for arm, host in zip(ARM_NAMES, hosts, strict=True):
+        data["arms"][arm].update(host=host, backend="ur_rtde", gripper="none")
+    data["recording"] = {"enabled": True, "directory": str(workdir)}
+    data["control"] = {"socket": str(workdir / "control.sock")}
+    data["mapping"]["calibration_dir"] = str(workdir / "calibration")
+    if sc.paper:
+        data["mapping"]["filter"] = "moving_average"
+        data["mapping"]["moving_average_window"] = 5
+    return Settings.model_validate(data)
+
+
+def _runner(settings: Settings) -> asyncio.Runner:
+    """The event loop ``teleop run`` uses (uvloop when configured and installed)."""
+    if settings.loop.uvloop:
+        try:
+            import uvloop
+
+            return asyncio.Runner(loop_factory=uvloop.new_event_loop)
+        except ImportError:
+            pass
+    return asyncio.Runner()
+
+
+def _tail(values: Sequence[float], count: int) -> list[float]:
+    return list(values[-count:]) if count > 0 else []
+
+
+async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunResult) -> None:
+    task = asyncio.create_task(service.run(), name="daemon")
+    started = asyncio.create_task(service.started.wait())
+    await asyncio.wait({task, started}, return_when=asyncio.FIRST_COMPLETED)
+    started.cancel()
+    if task.done():
+        raise RuntimeError(f"the daemon exited at start (exit code {task.result()})")
+    packetiser: asyncio.Task[None] | None = None
+    try:
+        if sc.paper:
+            packetiser = asyncio.create_task(
+                Packetiser(dict(service.writers), PAPER_PACKET_HZ).run(), name="packetiser"
+            )
+        deadline = time.monotonic() + 30.0
+        while min(service.metrics.setpoints.values()) == 0:
+            if task.done() or time.monotonic() > deadline:
+                raise RuntimeError(
+                    f"no set-points on both arms within 30 s: {service.metrics.setpoints}, "
+                    f"state {service.engine.watchdog.overall_state().value}"
+                )
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(sc.warmup_s)
+
+        m = service.metrics
+        writers = service.writers
+        sp0 = {a: m.setpoints[a] for a in ARM_NAMES}
+        calls0 = {a: writers[a].stats.servo_calls for a in ARM_NAMES}
+        late0 = {a: len(writers[a].stats.lateness_ns) for a in ARM_NAMES}
+        cycles0 = {a: writers[a].stats.cycles for a in ARM_NAMES}
+        skew0 = len(m.skew_ms)
+        frames0, dropped0 = m.frames, service.intake.dropped
+        meter = CpuMeter(["self", *sim_pids])
+        t0 = time.monotonic()
+        t0_ns = time.monotonic_ns()
+        if sc.rss:
+            res.rss.append((0.0, rss_bytes()))
+        while (elapsed := time.monotonic() - t0) < sc.window_s:
+            await asyncio.sleep(min(1.0, sc.window_s - elapsed))
+            if sc.rss:
+                res.rss.append((time.monotonic() - t0, rss_bytes()))
+            if task.done():
+                raise RuntimeError("the daemon stopped during the measurement")
+        t1_ns = time.monotonic_ns()
+        wall = (t1_ns - t0_ns) / 1e9
+        cpu = meter.percent()
+        res.cpu_percent, res.sims_cpu_percent = cpu[0], cpu[1:]
+        res.window_ns = (t0_ns, t1_ns)
+        for a in ARM_NAMES:
+            n = m.setpoints[a] - sp0[a]
+            res.latency_ms += _tail(list(m.latency_ms[a]), n)
+            stats = writers[a].stats
+            late = list(stats.lateness_ns)
+            cap = stats.lateness_ns.maxlen
+            # Lateness is appended on scheduled cycles only; once the deque is full, the
+            # window's share is at most one entry per cycle.
+            if cap is None or len(late) < cap:
+                count = len(late) - late0[a]
+            else:
+                count = min(len(late), stats.cycles - cycles0[a])
+            res.lateness_ms += [v / 1e6 for v in _tail(late, count)]
+            res.servo_hz[a] = (stats.servo_calls - calls0[a]) / wall
+        res.skew_ms = _tail(list(m.skew_ms), len(m.skew_ms) - skew0)
+        res.frames = m.frames - frames0
+        res.intake_dropped = service.intake.dropped - dropped0
+
+        end_s = sc.window_s + sc.hold_s
+        next_report = 30.0
+        while sc.hold_s and (elapsed := time.monotonic() - t0) < end_s:
+            await asyncio.sleep(min(1.0, end_s - elapsed))
+            res.rss.append((time.monotonic() - t0, rss_bytes()))
+            if task.done():
+                raise RuntimeError("the daemon stopped during the RSS run")
+            if res.rss[-1][0] >= next_report:
+                next_report += 30.0
+                progress(
+                    f"  {sc.key}: {res.rss[-1][0]:.0f}/{end_s:.0f} s, "
+                    f"RSS {res.rss[-1][1] / 2**20:.1f} MiB"
+                )
+
+        if sc.probe_s:
+            res.lag_with_ms = await loop_lag_ms(sc.probe_s)
+            progress(f"  {sc.key}: stopping both writers for the no-servo-thread probe")
+            await asyncio.gather(*(w.stop(timeout_s=5.0) for w in writers.values()))
+            await asyncio.sleep(1.0)
+            res.lag_without_ms = await loop_lag_ms(sc.probe_s)
+        if service.recorder is not None:
+            res.recorder_dropped = service.recorder.dropped
+    finally:
+        if packetiser is not None:
+            packetiser.cancel()
+        service.request_stop("benchmark done")
+        await task
+
+
+def run_scenario(sc: Scenario, hosts: Sequence[str], workdir: Path) -> RunResult:
+    """Start the simulators, run the daemon, stop everything, post-process the records."""
+    res = RunResult(sc)
+    track_path = workdir / "tracking.jsonl"
+    ur_paths = {arm: workdir / f"ur-{arm}.jsonl" for arm in ARM_NAMES}
+    session_path = workdir / "session.mcap"
+    log_file = open(workdir / "daemon.log", "w", encoding="utf-8")  # noqa: SIM115
+    try:
+        with ExitStack() as stack:
+            tracking = stack.enter_context(
+                SimProcess(
+                    [
+                        "tracking",
+                        "--port",
+                        "0",
+                        "--rate",
+                        f"{sc.rate_hz:g}",
+                        "--motion",
+                        sc.motion,
+                        "--record",
+                        str(track_path),
+                    ],
+                    stderr_path=workdir / "sim-tracking.log",
+                    name="tracking",
+                )
+            )
+            urs = [
+                stack.enter_context(
+                    SimProcess(
+                        ["ur", "--host", host, "--record", str(ur_paths[arm])],
+                        stderr_path=workdir / f"sim-ur-{arm}.log",
+                        name=f"ur-{arm}",
+                    )
+                )
+                for arm, host in zip(ARM_NAMES, hosts, strict=True)
+            ]
+            settings = scenario_settings(sc, str(tracking.ready["url"]), hosts, workdir)
+            configure_logging(settings.logging.level, "json", stream=log_file)
+            with _runner(settings) as runner:
+                service = Service(
+                    settings,
+                    session_path=session_path,
+                    control_path=str(workdir / "control.sock"),
+                    install_signal_handlers=False,
+                )
+                runner.run(_drive(service, sc, [tracking.pid, *(u.pid for u in urs)], res))
+                exit_code = service.exit_code
+            # ur_rtde's destructors hold the GIL for ~0.5 s each: collect them here, between
+            # runs, never inside the next measurement.
+            del service
+            gc.collect()
+            gc.freeze()  # what is left belongs to the harness: keep it out of later GC passes
+        res.load = load_average()
+        if exit_code != 0:
+            raise RuntimeError(f"the daemon exited with {exit_code} (see {workdir}/daemon.log)")
+    finally:
+        log_file.close()
+        configure_logging("warning", "json", stream=sys.stderr)
+    t0_ns, t1_ns = res.window_ns
+    sent = _tracking_sent(track_path)
+    res.frames_sent = sum(1 for t in sent.values() if t0_ns <= t < t1_ns)
+    extract = read_session(session_path, t0_ns, t1_ns)
+    for arm in ARM_NAMES:
+        mapped = extract.mapped_ns[arm]
+        for sp in extract.setpoints[arm]:
+            handed = mapped.get(sp.frame_id)
+            if handed is not None:
+                res.to_writer_ms.append((handed - sp.frame_received_ns) / 1e6)
+                res.writer_ms.append((sp.sent_ns - handed) / 1e6)
+        receipts = _controller_receipts(ur_paths[arm], t0_ns - 1_000_000_000, t1_ns + 10**9)
+        wire, skipped, unmatched = wire_to_wire(extract.setpoints[arm], sent, receipts)
+        res.wire_ms += wire
+        res.wire_skipped += skipped
+        res.wire_unmatched += unmatched
+    if sc.analyze:
+        _analyze(session_path, res)
+        if sc.motion == "jabs":
+            arm_settings = settings.arms.left
+            tau_s = servo_time_constant_s(arm_settings.lookahead_s, arm_settings.servo_gain)
+            res.floor_ms = servo_floor_ms(track_path, tau_s, settings.mapping.gain)
+            limits = (settings.mapping.max_linear_speed, settings.mapping.max_linear_accel)
+            res.floor_limited_ms = servo_floor_ms(
+                track_path, tau_s, settings.mapping.gain, limits=limits
+            )
+    return res
+
+
+# -- records ----------------------------------------------------------------------------------
+
+_TRACK_LINE = re.compile(rb'^\{"id":(\d+),"sent_ns":(\d+)')
+_UR_LINE = re.compile(rb'^\{"kind":"command","t_ns":(\d+)')
+
+Pose6 = tuple[float, float, float, float, float, float]
+
+
+def _tracking_sent(path: Path) -> dict[int, int]:
+    """Frame id -> the tracking simulator's send time (monotonic ns)."""
+    out: dict[int, int] = {}
+    with open(path, "rb") as fh:
+        for line in fh:
+            match = _TRACK_LINE.match(line)
+            if match:
+                out[int(match.group(1))] = int(match.group(2))
+    return out
+
+
+def _controller_receipts(path: Path, lo_ns: int, hi_ns: int) -> dict[Pose6, list[int]]:
+    """servoL pose -> receive times (sorted) in the controller simulator's record."""
+    out: dict[Pose6, list[int]] = {}
+    with open(path, "rb") as fh:
+        for line in fh:
+            match = _UR_LINE.match(line)
+            if not match or b'"cmd":"servoL"' not in line:
+                continue
+            t = int(match.group(1))
+            if not lo_ns <= t <= hi_ns:
+                continue
+            pose = json.loads(line).get("pose")
+            if isinstance(pose, list) and len(pose) == 6:
+                key: Pose6 = (pose[0], pose[1], pose[2], pose[3], pose[4], pose[5])
+                out.setdefault(key, []).append(t)
+    return out
+
+
+@dataclass(frozen=True)
+class SetpointRecord:
+    """One ``/<arm>/setpoint`` message."""
+
+    frame_id: int
+    frame_received_ns: int
+    sent_ns: int
+    pose: Pose6
+
+
+@dataclass
+class SessionExtract:
+    """Per arm: the set-points sent within the window (in send order) and the ``mapped_ns``
+    of each frame's target (taken right after the service handed the targets over)."""
+
+    setpoints: dict[str, list[SetpointRecord]]
+    mapped_ns: dict[str, dict[int, int]]
+
+
+def read_session(path: Path, lo_ns: int, hi_ns: int) -> SessionExtract:
+    """Read ``/<arm>/setpoint`` and ``/<arm>/target`` of a session (other topics are not
+    decoded), keeping set-points sent within ``[lo_ns, hi_ns)``."""
+    from mcap.reader import make_reader
+
+    out = SessionExtract({arm: [] for arm in ARM_NAMES}, {arm: {} for arm in ARM_NAMES})
+    setpoint_topics = {f"/{arm}/setpoint": arm for arm in ARM_NAMES}
+    target_topics = {f"/{arm}/target": arm for arm in ARM_NAMES}
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        for _, channel, message in reader.iter_messages(
+            topics=[*setpoint_topics, *target_topics], log_time_order=False
+        ):
+            p = json.loads(message.data)
+            if channel.topic in target_topics:
+                out.mapped_ns[target_topics[channel.topic]][p["frame_id"]] = p["mapped_ns"]
+            elif lo_ns <= p["sent_ns"] < hi_ns:
+                pose = p["pose"]
+                out.setpoints[setpoint_topics[channel.topic]].append(
+                    SetpointRecord(
+                        p["frame_id"],
+                        p["frame_received_ns"],
+                        p["sent_ns"],
+                        (pose[0], pose[1], pose[2], pose[3], pose[4], pose[5]),
+                    )
+                )
+    for records in out.setpoints.values():
+        records.sort(key=lambda r: r.sent_ns)
+    return out
+
+
+def wire_to_wire(
+    setpoints: Sequence[SetpointRecord],
+    sent_ns: dict[int, int],
+    receipts: dict[Pose6, list[int]],
+) -> tuple[list[float], int, int]:
+    """Per set-point: the controller's first receipt of its pose at or after its frame was
+    sent by the tracking simulator, minus that send time, ms.
+
+    Returns ``(latencies_ms, skipped, unmatched)``: ``skipped`` counts set-points whose pose
+    equals the previous one (the controller cannot tell them apart), ``unmatched`` those
+    without a frame send time or a receipt.
+    """
+    out: list[float] = []
+    skipped = unmatched = 0
+    previous: Pose6 | None = None
+    for sp in setpoints:
+        if sp.pose == previous:
+            skipped += 1
+            continue
+        previous = sp.pose
+        frame_sent = sent_ns.get(sp.frame_id)
+        times = receipts.get(sp.pose)
+        if frame_sent is None or not times:
+            unmatched += 1
+            continue
+        i = bisect.bisect_left(times, frame_sent)
+        if i == len(times):
+            unmatched += 1
+            continue
+        out.append((times[i] - frame_sent) / 1e6)
+    return out, skipped, unmatched
+
+
+# -- the toolkit's analysis (response time, end-to-end lag) ------------------------------------
+
+
+def _analyze(path: Path, res: RunResult) -> None:
+    from teleop.toolkit.report import analyze
+    from teleop.toolkit.session import load_session
+
+    session = load_session(path)
+    report = analyze(session)
+    for arm in ARM_NAMES:
+        res.response_ms += [float(v) for v in report.details[arm]["response_ms"]]
+        hand = session.hands[arm]
+        tel = session.arms[arm].telemetry
+        res.e2e_lag_ms[arm] = affine_lag_ms(
+            hand.received_ns / 1e9, hand.position, tel.read_ns / 1e9, tel.tcp_pose[:, :3]
+        )
+        targets = session.arms[arm].targets
+        res.target_lag_ms[arm] = affine_lag_ms(
+            hand.received_ns / 1e9, hand.position, targets.mapped_ns / 1e9, targets.pose[:, :3]
+        )
+
+
+def affine_lag_ms(
+    t_in: Any,
+    p_in: Any,
+    t_out: Any,
+    p_out: Any,
+    *,
+    max_lag_s: float = 0.4,
+    step_s: float = 0.002,
+    edge_s: float = 0.5,
+) -> float:
+    """How far ``p_out`` trails ``p_in``, ms: the shift ``L`` for which an affine map of the
+    input trajectory at ``t - L`` explains the output at ``t`` best (least squares).
+
+    ``p_in`` (N, 3) and ``p_out`` (M, 3) may be in different frames and units (the map absorbs
+    axis permutation, gain and offset). For each ``L`` in ``0..max_lag_s`` (step ``step_s``)
+    the input is interpolated at the output times ``t - L`` (output samples within ``edge_s``
+    of the input's span ends, or of a gap over 0.1 s, are left out), ``[p_in, 1]`` is
+    regressed onto ``p_out`` and the residual sum of squares is kept; the minimum is refined
+    with a parabola. NaN when there is too little data.
+    """
+    ti = np.asarray(t_in, dtype=np.float64)
+    pi = np.asarray(p_in, dtype=np.float64)
+    to = np.asarray(t_out, dtype=np.float64)
+    po = np.asarray(p_out, dtype=np.float64)
+    if ti.size < 10 or to.size < 10:
+        return math.nan
+    keep = (to >= ti[0] + max_lag_s + edge_s) & (to <= ti[-1] - edge_s)
+    gaps = np.flatnonzero(np.diff(ti) > 0.1)
+    for g in gaps:
+        keep &= ~((to >= ti[g] - edge_s) & (to <= ti[g + 1] + max_lag_s + edge_s))
+    to, po = to[keep], po[keep]
+    if to.size < 10:
+        return math.nan
+    lags = np.arange(0.0, max_lag_s + step_s / 2, step_s)
+    sse = np.empty(lags.size)
+    for k, lag in enumerate(lags):
+        shifted = np.stack([np.interp(to - lag, ti, pi[:, j]) for j in range(3)], axis=1)
+        design = np.column_stack([shifted, np.ones(to.size)])
+        coef, *_ = np.linalg.lstsq(design, po, rcond=None)
+        resid = po - design @ coef
+        sse[k] = float(np.sum(resid * resid))
+    k = int(np.argmin(sse))
+    shift = 0.0
+    if 0 < k < lags.size - 1:
+        y0, y1, y2 = sse[k - 1], sse[k], sse[k + 1]
+        den = y0 - 2.0 * y1 + y2
+        if den > 0:
+            shift = 0.5 * (y0 - y2) / den
+    return float((lags[k] + shift * step_s) * 1e3)
+
+
+def servo_time_constant_s(lookahead_s: float, gain: float, cycle_s: float = 0.002) -> float:
+    """The controller simulator's servo tracking time constant (``teleop.sim.ur.controller``:
+    a first-order lag of ``lookahead * sqrt(300 / gain)`` plus one control cycle)."""
+    return lookahead_s * math.sqrt(300.0 / gain) + cycle_s
+
+
+def limit_motion(
+    target: Any, dt_s: float, max_speed: float, max_accel: float
+) -> np.ndarray[Any, np.dtype[np.float64]]:
+    """A path (N, 3) sampled every ``dt_s`` followed under a speed and an acceleration limit
+    (same length unit): each step steers the velocity toward the target, no faster than
+    ``max_speed`` and no faster than it can brake within the remaining distance, changing it
+    by at most ``max_accel * dt_s``."""
+    path = np.asarray(target, dtype=np.float64)
+    out = np.empty_like(path)
+    x = path[0].copy()
+    v = np.zeros(3)
+    dv_max = max_accel * dt_s
+    for i in range(path.shape[0]):
+        err = path[i] - x
+        dist = float(np.linalg.norm(err))
+        if dist > 0.0:
+            speed = min(max_speed, math.sqrt(2.0 * max_accel * dist), dist / dt_s)
+            v_des = err * (speed / dist)
+        else:
+            v_des = np.zeros(3)
+        dv = v_des - v
+        n = float(np.linalg.norm(dv))
+        if n > dv_max:
+            dv *= dv_max / n
+        v = v + dv
+        x = x + v * dt_s
+        out[i] = x
+    return out
+
+
+def servo_floor_ms(
+    track_path: Path,
+    tau_s: float,
+    gain: float,
+    *,
+    limits: tuple[float, float] | None = None,
+    dt_s: float = 0.002,
+) -> float:
+    """Mean response time of the simulated arm to the ideal target: the physical floor.
+
+    The ideal target is ``gain`` times the noise-free hand path (the tracking record's
+    ``truth``): no filter, no latency, no packetisation; with ``limits`` (max speed m/s, max
+    acceleration m/s^2) it is first passed through :func:`limit_motion`. The arm follows it with
+    the controller simulator's first-order lag ``tau_s``. Onsets are detected as the toolkit
+    does (hand > 50 mm/s after 0.2 s at rest, TCP > 50 * gain mm/s after 0.1 s at rest).
+    """
+    from teleop.toolkit import metrics
+    from teleop.toolkit.report import AnalysisConfig
+
+    cfg = AnalysisConfig()
+    t_all: list[float] = []
+    truth: dict[str, list[list[float] | None]] = {arm: [] for arm in ARM_NAMES}
+    with open(track_path, encoding="utf-8") as fh:
+        for line in fh:
+            rec = json.loads(line)
+            t_all.append(rec["sent_ns"] / 1e9)
+            for arm in ARM_NAMES:
+                truth[arm].append(rec["truth"].get(arm))
+    delays: list[float] = []
+    for arm in ARM_NAMES:
+        keep = [i for i, p in enumerate(truth[arm]) if p is not None]
+        if len(keep) < 10:
+            continue
+        t = np.array([t_all[i] for i in keep])
+        pos = np.array([truth[arm][i] for i in keep], dtype=np.float64)
+        grid = np.arange(t[0], t[-1], dt_s)
+        target = np.stack([np.interp(grid, t, pos[:, k]) for k in range(3)], axis=1) * gain
+        if limits is not None:
+            target = limit_motion(target, dt_s, limits[0] * 1e3, limits[1] * 1e3)
+        alpha = 1.0 - math.exp(-dt_s / tau_s)
+        tcp = np.empty_like(target)
+        tcp[0] = target[0]
+        for i in range(1, grid.size):
+            tcp[i] = tcp[i - 1] + (target[i - 1] - tcp[i - 1]) * alpha
+        kw = {"dt_s": cfg.grid_dt_s, "half_window_s": cfg.speed_half_window_s}
+        gh, vh = metrics.speed_on_grid(t, pos, **kw)
+        gt, vt = metrics.speed_on_grid(grid, tcp, **kw)
+        on_h = metrics.motion_onsets(gh, vh, threshold=cfg.hand_onset_mm_s, rest_s=cfg.hand_rest_s)
+        on_t = metrics.motion_onsets(
+            gt, vt, threshold=cfg.hand_onset_mm_s * gain, rest_s=cfg.tcp_rest_s
+        )
+        _, d = metrics.match_onsets(on_h, on_t, window_s=cfg.response_window_s)
+        delays += [float(v) * 1e3 for v in d]
+    return summarize(delays).mean
+
+
+# -- rows -------------------------------------------------------------------------------------
+
+
+def _rss_rows(res: RunResult, quick: bool) -> list[Row]:
+    if len(res.rss) < 4:
+        return []
+    t = np.array([s for s, _ in res.rss])
+    mb = np.array([b for _, b in res.rss]) / 2**20
+    half = t >= t[-1] / 2
+    slope = float(np.polyfit(t[half], mb[half], 1)[0]) * 60.0 if half.sum() >= 3 else math.nan
+    minutes = t[-1] / 60.0
+    return [
+        row("RSS after warm-up @1000 Hz", float(mb[0]), "MiB", digits=1),
+        row(f"RSS after {minutes:.1f} min @1000 Hz", float(mb[-1]), "MiB", digits=1),
+        row("RSS growth over the run @1000 Hz", float(mb[-1] - mb[0]), "MiB", digits=2),
+        row(
+            "RSS slope, second half of the run",
+            slope,
+            "MiB/min",
+            le=RSS_SLOPE_MB_PER_MIN,
+            goal=f"<= {RSS_SLOPE_MB_PER_MIN:g} MiB/min (no growth)",
+            digits=2,
+        ),
+    ]
+
+
+def rows_for(results: dict[str, RunResult], quick: bool) -> list[Row]:
+    """The table rows from the scenario results."""
+    rows: list[Row] = []
+    for key in ("60", "120", "1000"):
+        res = results.get(key)
+        if res is None:
+            continue
+        at = f"@{key} Hz"
+        lat = summarize(res.latency_ms)
+        rows += [
+            row(f"control-loop latency p50 {at}", lat.p50, "ms"),
+            row(f"control-loop latency p99 {at}", lat.p99, "ms", le=LATENCY_P99_MS),
+            row(f"control-loop latency max {at}", lat.max, "ms", le=LATENCY_MAX_MS),
+        ]
+        to_writer, writer = summarize(res.to_writer_ms), summarize(res.writer_ms)
+        rows += [
+            row(f"  of which received -> handed to writer p50 {at}", to_writer.p50, "ms"),
+            row(f"  of which received -> handed to writer p99 {at}", to_writer.p99, "ms"),
+            row(f"  of which handed to writer -> sent p50 {at}", writer.p50, "ms"),
+            row(f"  of which handed to writer -> sent p99 {at}", writer.p99, "ms"),
+        ]
+        wire = summarize(res.wire_ms)
+        rows += [
+            row(f"wire-to-wire latency p50 {at}", wire.p50, "ms"),
+            row(f"wire-to-wire latency p99 {at}", wire.p99, "ms"),
+            row(f"wire-to-wire latency max {at}", wire.max, "ms"),
+        ]
+        skew = summarize(res.skew_ms)
+        rows += [
+            row(f"inter-arm skew p50 {at}", skew.p50, "ms"),
+            row(f"inter-arm skew p99 {at}", skew.p99, "ms", le=SKEW_P99_MS),
+        ]
+        jit = summarize(res.lateness_ms)
+        rows.append(row(f"servo period jitter p99 {at}", jit.p99, "ms", le=JITTER_P99_MS))
+        rate = min(res.servo_hz.values()) if res.servo_hz else math.nan
+        rows.append(
+            row(
+                f"set-point stream rate (slower arm) {at}",
+                rate,
+                "Hz",
+                ge=0.98 * CONTROLLER_HZ,
+                goal=f"controller rate ({CONTROLLER_HZ:g} Hz)",
+                digits=1,
+            )
+        )
+        if key == "1000":
+            rows.append(
+                row(
+                    f"frames processed / sent {at}",
+                    100.0 * res.frames / res.frames_sent if res.frames_sent else math.nan,
+                    "%",
+                    digits=2,
+                )
+            )
+            rows.append(row(f"frames dropped by the intake queue {at}", res.intake_dropped, ""))
+        if res.cpu_percent == res.cpu_percent and res.scenario.cpu:
+            rows.append(
+                row(
+                    f"daemon CPU {at} ({res.scenario.window_s:g} s)",
+                    res.cpu_percent,
+                    "%",
+                    le=CPU_120_PERCENT,
+                    goal=f"<= {CPU_120_PERCENT:g} % of a core",
+                    digits=2,
+                )
+            )
+            rows.append(
+                row(f"simulators' CPU {at} (context)", sum(res.sims_cpu_percent), "%", digits=1)
+            )
+        if res.lag_with_ms:
+            rows.append(
+                row(
+                    "event-loop lag p99, both servo threads running",
+                    summarize(res.lag_with_ms).p99,
+                    "ms",
+                    le=LOOP_LAG_P99_MS,
+                )
+            )
+            rows.append(
+                row(
+                    "event-loop lag p99, servo threads stopped",
+                    summarize(res.lag_without_ms).p99,
+                    "ms",
+                )
+            )
+        if res.scenario.rss:
+            rows += _rss_rows(res, quick)
+    idle = results.get("idle")
+    if idle is not None and idle.lag_with_ms:
+        rows.append(
+            row(
+                "event-loop lag p99, idle loop (timer floor)", summarize(idle.lag_with_ms).p99, "ms"
+            )
+        )
+    rows += _baseline_rows(results)
+    return rows
+
+
+def _baseline_rows(results: dict[str, RunResult]) -> list[Row]:
+    """Ours against the paper's pipeline on the same input: response time (jabs) and
+    end-to-end lag (sweep), and their ratios."""
+    rows: list[Row] = []
+    resp = {k: summarize(results[k].response_ms) for k in ("ours", "paper") if k in results}
+    if "ours" in resp:
+        rows.append(
+            row(
+                "response time mean, ours (jabs @60 Hz)",
+                resp["ours"].mean,
+                "ms",
+                le=RESPONSE_MS,
+                goal=f"<= {RESPONSE_MS:g} ms (sim)",
+                digits=1,
+            )
+        )
+        rows.append(row("response time p50, ours", resp["ours"].p50, "ms", digits=1))
+        rows.append(
+            row(
+                "response floor: ideal target, simulated servo",
+                results["ours"].floor_ms,
+                "ms",
+                digits=1,
+            )
+        )
+        rows.append(
+            row(
+                "response floor: ideal target, motion limits + simulated servo",
+                results["ours"].floor_limited_ms,
+                "ms",
+                digits=1,
+            )
+        )
+    if "paper" in resp:
+        rows.append(
+            row(
+                "response time mean, paper's pipeline (MA-5, 10 Hz set-points)",
+                resp["paper"].mean,
+                "ms",
+                goal=f"paper: {PAPER['response_ms']:g} ms (robot)",
+                digits=1,
+            )
+        )
+        rows.append(row("response time p50, paper's pipeline", resp["paper"].p50, "ms", digits=1))
+        lat = summarize(results["paper"].latency_ms)
+        rows.append(
+            row(
+                "control-loop latency mean, paper's pipeline",
+                lat.mean,
+                "ms",
+                goal=f"paper: {PAPER['latency_mean_ms']:g} ms",
+                digits=2,
+            )
+        )
+    if "ours" in resp and "paper" in resp:
+        rows.append(
+            row(
+                "response time ratio ours / paper's",
+                ratio(resp["ours"].mean, resp["paper"].mean),
+                "",
+                le=1.0,
+                goal="< 1",
+                digits=3,
+            )
+        )
+    for motion, suffix in (("jabs", ""), ("sweep", "-sweep")):
+        ours, paper = results.get(f"ours{suffix}"), results.get(f"paper{suffix}")
+        for label, res in (("ours", ours), ("paper's pipeline", paper)):
+            if res is None:
+                continue
+            rows.append(
+                row(
+                    f"end-to-end lag (TCP behind hand), {label}, {motion} @60 Hz",
+                    _mean(res.e2e_lag_ms.values()),
+                    "ms",
+                    digits=1,
+                )
+            )
+            rows.append(
+                row(
+                    f"  of which target behind hand, {label}, {motion}",
+                    _mean(res.target_lag_ms.values()),
+                    "ms",
+                    digits=1,
+                )
+            )
+        if ours is not None and paper is not None:
+            rows.append(
+                row(
+                    f"end-to-end lag ratio ours / paper's, {motion}",
+                    ratio(_mean(ours.e2e_lag_ms.values()), _mean(paper.e2e_lag_ms.values())),
+                    "",
+                    le=1.0,
+                    goal="< 1",
+                    digits=3,
+                )
+            )
+    return rows
+
+
+def _mean(values: Any) -> float:
+    a = np.asarray(list(values), dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(a.mean()) if a.size else math.nan
+
+
+def _describe(res: RunResult) -> str:
+    lat = summarize(res.latency_ms)
+    wire = summarize(res.wire_ms)
+    return (
+        f"latency p50 {lat.p50:.3f} p99 {lat.p99:.3f} max {lat.max:.3f} ms (n={lat.n}); "
+        f"wire p50 {wire.p50:.3f} ms (n={wire.n}, skipped {res.wire_skipped}, "
+        f"unmatched {res.wire_unmatched}); frames {res.frames}/{res.frames_sent}; "
+        f"CPU {res.cpu_percent:.1f} %, sims {[round(c, 1) for c in res.sims_cpu_percent]}; "
+        f"load {res.load[0]:.2f}"
+    )
+
+
+async def _idle_probe(duration_s: float) -> list[float]:
+    return await loop_lag_ms(duration_s)
+
+
+def run_all(
+    quick: bool, only: set[str] | None = None, keep: Path | None = None
+) -> dict[str, RunResult]:
+    """Run the scenarios (all, or the keys in ``only``) and return their results. The work
+    directories (records, sessions, logs) are deleted unless ``keep`` names where to put them."""
+    results: dict[str, RunResult] = {}
+    if only is None or "idle" in only or "120" in only:
+        idle = RunResult(Scenario("idle", 0.0, "", 0.0, 0.0))
+        with _runner(Settings()) as runner:
+            idle.lag_with_ms = runner.run(_idle_probe(2.0 if quick else 5.0))
+        results["idle"] = idle
+    root = keep if keep is not None else Path(tempfile.mkdtemp(prefix="teleop-bench-"))
+    root.mkdir(parents=True, exist_ok=True)
+    try:
+        for index, sc in enumerate(scenarios(quick)):
+            if only is not None and sc.key not in only:
+                continue
+            workdir = root / sc.key
+            workdir.mkdir(exist_ok=True)
+            hosts = ADDRESS_PAIRS[index % len(ADDRESS_PAIRS)]
+            total = sc.warmup_s + sc.window_s + sc.hold_s + 2 * sc.probe_s
+            progress(f"pipeline {sc.key}: {sc.motion} @{sc.rate_hz:g} Hz, ~{total:.0f} s")
+            t0 = time.monotonic()
+            res = run_scenario(sc, hosts, workdir)
+            progress(f"  {sc.key} done in {time.monotonic() - t0:.0f} s: {_describe(res)}")
+            results[sc.key] = res
+    finally:
+        if keep is None:
+            shutil.rmtree(root, ignore_errors=True)
+    return results
+
+
+def run(quick: bool) -> list[dict[str, object]]:
+    """Rows ``{"name", "value", "unit", "goal", "ok"}`` (see the module docstring)."""
+    return rows_for(run_all(quick), quick)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the rows; ``--only KEY[,KEY]`` runs some scenarios, ``--keep DIR`` keeps their
+    records; exit 1 if a goal is missed."""
+    args = sys.argv[1:] if argv is None else argv
+    quick = "--quick" in args
+    only: set[str] | None = None
+    if "--only" in args:
+        only = set(args[args.index("--only") + 1].split(","))
+    keep = Path(args[args.index("--keep") + 1]) if "--keep" in args else None
+    rows = rows_for(run_all(quick, only, keep), quick)
+    for r in rows:
+        mark = {True: "ok  ", False: "MISS", None: "    "}[r["ok"]]  # type: ignore[index]
+        print(f"{mark} {r['name']:<58} {r['value']!s:>10} {r['unit']:<7} {r['goal']}")
+    return 0 if all(r["ok"] is not False for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
