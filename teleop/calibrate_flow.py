@@ -96,6 +96,7 @@ __all__ = [
     "calibration_offsets",
     "fit_lines",
     "plan_points",
+    "reference_palm",
     "run_calibrate",
     "window_stats",
 ]
@@ -119,6 +120,8 @@ Phase = Literal[
 DEFAULT_SPREAD_M: Final = 0.08
 """Half-size of the preset point pattern around the home pose (m)."""
 MAX_POINTS: Final = 20
+_SHRINK: Final = 0.8
+_SHRINK_STEPS: Final = 6
 _DEFAULT_CONFIG: Final = "settings.toml"
 
 # --------------------------------------------------------------------------------------------
@@ -483,6 +486,31 @@ class StableWindowCapture:
 # Pure core: where to put the points, how to report the fit
 
 
+def reference_palm(
+    history: Iterable[tuple[float, Vec3]], move_start: float, move_end: float, fresh_s: float = 0.5
+) -> Vec3 | None:
+    """Where the palm was when the arm started moving to a new point (mm), or ``None``.
+
+    ``history``: ``(time, palm)`` samples, oldest first. The palm at the start of the move is
+    the newest sample at or before ``move_start`` when it is at most ``fresh_s`` old; else
+    the first sample seen during the move (the hand came into view while the arm moved).
+    ``None`` when the hand was seen neither way (it was placed after the arm arrived). A
+    capture must be away from this position, so a palm left where it rested is never
+    paired with the new TCP.
+    """
+    before: tuple[float, Vec3] | None = None
+    for t, palm in history:
+        if t <= move_start:
+            before = (t, palm)
+            continue
+        if before is not None and move_start - before[0] <= fresh_s:
+            return before[1]
+        return palm if t <= move_end else None
+    if before is not None and move_start - before[0] <= fresh_s:
+        return before[1]
+    return None
+
+
 def calibration_offsets(n: int, spread_m: float = DEFAULT_SPREAD_M) -> list[Vec3]:
     """``n`` offsets (m) from the pattern's centre, every coordinate within ``+-spread_m``.
 
@@ -539,12 +567,13 @@ def plan_points(
 ) -> list[Vec3]:
     """TCP positions (base frame, m) for ``n`` calibration points around ``center_m``.
 
-    The pattern of :func:`calibration_offsets` is shrunk (by halves, at most twice) until
-    every point lies ``margin_m`` inside the box and the reach sphere and passes ``accept``
-    (e.g. an inverse-kinematics check). Raises :class:`CalibrationError` when no size fits.
+    The pattern of :func:`calibration_offsets` is shrunk by steps of 0.8 (down to a quarter
+    of ``spread_m``, ``_SHRINK_STEPS`` steps) until every point lies ``margin_m`` inside the
+    box and the reach sphere and passes ``accept`` (e.g. an inverse-kinematics check).
+    Raises :class:`CalibrationError` when no size fits.
     """
     size = spread_m
-    for _ in range(3):
+    for _ in range(_SHRINK_STEPS + 1):
         points = [
             (center_m[0] + o[0], center_m[1] + o[1], center_m[2] + o[2])
             for o in calibration_offsets(n, size)
@@ -555,9 +584,10 @@ def plan_points(
             for p in points
         ):
             return points
-        size /= 2.0
+        size *= _SHRINK
+    smallest = spread_m * _SHRINK**_SHRINK_STEPS
     raise CalibrationError(
-        f"no +-{size * 2e2:.1f}..{spread_m * 1e2:.0f} cm point pattern around "
+        f"no +-{smallest * 1e2:.1f}..{spread_m * 1e2:.0f} cm point pattern around "
         f"({center_m[0]:.3f}, {center_m[1]:.3f}, {center_m[2]:.3f}) m fits the workspace "
         "box, the reach sphere and the joint limits: jog the arm nearer the home pose"
     )
@@ -614,6 +644,10 @@ class _Reading:
 
 
 RTDE_PORT: Final = 30004
+_MOVE_POLL_S: Final = 0.02
+_HISTORY_FRAMES: Final = 2000
+_ARRIVED_M: Final = 0.001
+_STOP_DECEL_M_S2: Final = 2.0
 _PROBE_TIMEOUT_S: Final = 3.0
 _RECEIVE_VARIABLES: Final = [
     "timestamp",
@@ -699,12 +733,13 @@ class _RtdeArm:
             raise ArmConnectionError(self.arm, f"{self.host} reports no valid TCP pose yet")
         return _Reading(now, (pose[0], pose[1], pose[2], pose[3], pose[4], pose[5]), tuple(q))
 
-    def move_to(self, pose: Pose, speed: float, accel: float) -> None:
+    def start_move(self, pose: Pose, speed: float, accel: float) -> None:
+        """Start an asynchronous ``moveL`` (follow it with :meth:`move_progress`)."""
         control = self._control
         if control is None:
             raise ArmCommandError(self.arm, "moveL needs the control interface (move mode)")
         try:
-            ok = bool(control.moveL(list(pose), speed, accel, False))
+            ok = bool(control.moveL(list(pose), speed, accel, True))
         except RuntimeError as exc:
             raise ArmCommandError(self.arm, f"moveL on {self.host}: {exc}") from None
         if not ok:
@@ -714,6 +749,23 @@ class _RtdeArm:
                 f"moveL to {_fmt(pose[:3])} m was refused by {self.host} "
                 f"(TCP now at {_fmt(reading.pose[:3])} m)",
             )
+
+    def move_progress(self) -> int:
+        """ur_rtde's async progress: < 0 once no move is running."""
+        control = self._control
+        if control is None:
+            raise ArmCommandError(self.arm, "no control interface")
+        try:
+            return int(control.getAsyncOperationProgress())
+        except RuntimeError as exc:
+            raise ArmConnectionError(self.arm, f"{self.host}: {exc}") from None
+
+    def stop_move(self, decel: float) -> None:
+        """Decelerate the TCP to rest (``stopL``); never raises."""
+        control = self._control
+        if control is not None:
+            with contextlib.suppress(Exception):
+                control.stopL(decel)
 
     def release(self) -> tuple[Any, Any]:
         """Hand over the (control, receive) objects for teardown; the arm is unusable after."""
@@ -770,6 +822,46 @@ class _ArmLink:
         except asyncio.CancelledError:
             with contextlib.suppress(Exception):
                 await future
+            raise
+
+    async def move_to(self, pose: Pose, speed: float, accel: float) -> None:
+        """``moveL`` to ``pose`` and wait until the TCP is there (within 1 mm).
+
+        The move is asynchronous on the controller, so that whatever ends the wait early
+        (Ctrl-C, a stop, a timeout of twice the expected duration + 3 s) stops the arm with
+        ``stopL`` before the error propagates.
+        """
+        rtde = self.rtde
+        begin = await self.call(rtde.read)
+        distance = math.dist(begin.pose[:3], pose[:3])
+        expected = distance / speed + speed / accel
+        started = time.monotonic()
+        deadline = started + 2.0 * expected + 3.0
+        await self.call(rtde.start_move, pose, speed, accel)
+        try:
+            while True:
+                await asyncio.sleep(_MOVE_POLL_S)
+                progress = await self.call(rtde.move_progress)
+                reading = await self.call(rtde.read)  # raises on a protective stop
+                now = time.monotonic()
+                if progress < 0:
+                    off = math.dist(reading.pose[:3], pose[:3])
+                    if off <= _ARRIVED_M:
+                        return
+                    if now - started > 0.5:
+                        raise ArmCommandError(
+                            self.arm,
+                            f"moveL ended at {_fmt(reading.pose[:3])} m, {off * 1e3:.1f} mm "
+                            f"short of {_fmt(pose[:3])} m",
+                        )
+                if now > deadline:
+                    raise ArmCommandError(
+                        self.arm,
+                        f"moveL to {_fmt(pose[:3])} m did not arrive within "
+                        f"{deadline - started:.1f} s",
+                    )
+        except BaseException:
+            await self.call(rtde.stop_move, _STOP_DECEL_M_S2)
             raise
 
     async def close(self) -> None:
@@ -862,7 +954,7 @@ class _Shared:
     """State the tracking callbacks share with the flow (event-loop thread only)."""
 
     arms: tuple[ArmName, ...]
-    latest: dict[ArmName, tuple[float, Vec3]] = field(default_factory=dict)
+    history: dict[ArmName, deque[tuple[float, Vec3]]] = field(default_factory=dict)
     captures: dict[ArmName, StableWindowCapture] = field(default_factory=dict)
     waiters: dict[ArmName, asyncio.Future[Capture]] = field(default_factory=dict)
     progress: dict[ArmName, _Progress] = field(default_factory=dict)
@@ -921,7 +1013,10 @@ def _on_frame(shared: _Shared, assigner: HandAssigner) -> Callable[[Frame], None
             item = assigned.get(arm)
             hand = item.hand if item is not None else None
             if hand is not None:
-                shared.latest[arm] = (now, hand.palm_position)
+                history = shared.history.get(arm)
+                if history is None:
+                    history = shared.history[arm] = deque(maxlen=_HISTORY_FRAMES)
+                history.append((now, hand.palm_position))
             capture = shared.captures.get(arm)
             if capture is None:
                 continue
@@ -1049,15 +1144,18 @@ async def _calibrate_arm(
         label = f"point {index + 1}/{n_points}"
         avoid_palms = [c.palm_mm for c in captures]
         if move:
-            seen = shared.latest.get(arm)
-            if seen is not None and time.monotonic() - seen[0] < 0.5:
-                avoid_palms.append(seen[1])  # the palm must follow the tool to the new point
             console.arm(arm, f"{label}: moving the TCP to {_fmt(target)} m")
             rot = start.pose
             pose: Pose = (target[0], target[1], target[2], rot[3], rot[4], rot[5])
-            await link.call(
-                link.rtde.move_to, pose, options.move_speed_m_s, options.move_accel_m_s2
-            )
+            before = await link.call(link.rtde.read)
+            move_start = time.monotonic()
+            await link.move_to(pose, options.move_speed_m_s, options.move_accel_m_s2)
+            history = shared.history.get(arm, ())
+            left_behind = reference_palm(history, move_start, time.monotonic())
+            # Only a real move can leave the palm behind (a re-run may start on point 1).
+            moved = math.dist(before.pose[:3], target) >= settings.min_tcp_separation_m
+            if left_behind is not None and moved:
+                avoid_palms.append(left_behind)  # the palm must follow the tool
         else:
             console.arm(
                 arm, f"{label}: jog the TCP to about {_fmt(target)} m (>= 2 cm from the others)"
@@ -1083,9 +1181,7 @@ async def _calibrate_arm(
         )
     if move and options.return_to_start:
         console.arm(arm, f"returning the TCP to {_fmt(start.pose[:3])} m")
-        await link.call(
-            link.rtde.move_to, start.pose, options.move_speed_m_s, options.move_accel_m_s2
-        )
+        await link.move_to(start.pose, options.move_speed_m_s, options.move_accel_m_s2)
     leap = np.array([c.palm_mm for c in captures], dtype=np.float64)
     robot = np.array([c.tcp_m for c in captures], dtype=np.float64)
     try:

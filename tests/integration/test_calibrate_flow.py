@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import contextlib
+import io
 import json
 import math
 import os
@@ -14,6 +15,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
@@ -22,9 +24,10 @@ import numpy as np
 import pytest
 
 from teleop import kinematics
-from teleop.calibrate_flow import FlowOptions, run_calibrate
+from teleop.calibrate_flow import FlowOptions, calibrate, plan_points, run_calibrate
 from teleop.calibration import Similarity, load_calibration
 from teleop.frames import ArmName
+from teleop.settings import load_settings
 from teleop.sim.operator import DEFAULT_PALM_HOME_MM, MarkerOperator, make_truth
 from teleop.sim.processes import SimProcess
 from teleop.sim.tracking import TrackingSimulator
@@ -366,4 +369,57 @@ def test_an_implausible_scale_is_refused_with_the_fit_message(
     assert len(lines) == 1, err
     assert "arm left: fit refused: fitted scale 0.15" in lines[0]
     assert "outside the plausible range" in lines[0]
+    assert not (tmp_path / "cal" / "left.json").exists()
+
+
+@pytest.mark.timeout(60)
+def test_cancelling_during_a_move_stops_the_arm(
+    controllers: dict[ArmName, str], tmp_path: Path
+) -> None:
+    """Cancelling the flow while it moves the arm (what Ctrl-C does) stops the arm with stopL:
+    it ends at rest, partway, well short of the calibration point."""
+    import rtde_control
+
+    host = controllers["left"]
+    control = rtde_control.RTDEControlInterface(host, 125.0)
+    try:
+        assert control.moveL(list(kinematics.HOME_POSE), 0.25, 1.2)
+    finally:
+        control.stopScript()
+        control.disconnect()
+    home = np.array(kinematics.HOME_POSE[:3])
+    target = np.array(plan_points(3, (home[0], home[1], home[2]))[0])
+
+    async def body() -> str:
+        async with TrackingSimulator(port=0, motion="still", drop_prob=0.0) as tracker:
+            settings = load_settings(write_config(tmp_path, tracker.url))
+            moving = asyncio.Event()
+
+            class Watch(io.StringIO):
+                def write(self, text: str) -> int:
+                    if "moving the TCP to" in text:
+                        moving.set()
+                    return super().write(text)
+
+            out = Watch()
+            slow = FlowOptions(move_speed_m_s=0.05, move_accel_m_s2=0.5)
+            task = asyncio.create_task(
+                calibrate(settings, ["left"], n_points=3, options=slow, out=out)
+            )
+            async with asyncio.timeout(10):
+                await moving.wait()
+            await asyncio.sleep(0.6)
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+            return out.getvalue()
+
+    out = asyncio.run(body())
+    assert "point 1/3: moving the TCP to" in out
+    first = tcp_position(host)
+    time.sleep(0.3)
+    second = tcp_position(host)
+    assert np.linalg.norm(second - first) < 1e-4  # at rest
+    assert np.linalg.norm(first - home) > 0.005  # it had started moving
+    assert np.linalg.norm(first - target) > 0.03  # and was stopped short
     assert not (tmp_path / "cal" / "left.json").exists()

@@ -21,11 +21,13 @@ from teleop.calibrate_flow import (
     calibration_offsets,
     fit_lines,
     plan_points,
+    reference_palm,
     window_stats,
 )
 from teleop.calibration import fit_similarity
 from teleop.errors import CalibrationError
 from teleop.frames import Hand, Vec3
+from teleop.settings import WorkspaceSettings
 from teleop.sim.operator import (
     OperatorNoise,
     PalmFollower,
@@ -325,6 +327,17 @@ def test_any_still_pair_is_captured_exactly_on_time(
     assert 0.75 - 1e-9 <= t <= 0.75 + 2.0 / rate_hz + 1e-9
 
 
+def test_the_palm_left_behind_is_where_it_was_when_the_move_started() -> None:
+    """The reference palm is the newest sample before the move when fresh (<= 0.5 s old),
+    else the first one seen during the move, else none."""
+    a, b, c = (0.0, 200.0, 0.0), (10.0, 200.0, 0.0), (20.0, 200.0, 0.0)
+    assert reference_palm([(0.5, a), (0.9, b), (1.2, c)], 1.0, 2.0) == b
+    assert reference_palm([(0.3, a), (1.2, c), (1.3, b)], 1.0, 2.0) == c
+    assert reference_palm([(0.3, a), (2.5, c)], 1.0, 2.0) is None
+    assert reference_palm([(0.8, a)], 1.0, 2.0) == a
+    assert reference_palm([], 1.0, 2.0) is None
+
+
 # ---------------------------------------------------------------------------- pinch trigger
 
 
@@ -416,24 +429,37 @@ def test_offsets_refuse_bad_counts() -> None:
 
 
 def test_planned_points_around_home_are_reachable_and_inside_the_box() -> None:
-    """The default 3- and 4-point plans around the home pose lie inside the paper's box and
-    are reachable by the UR3e with the home orientation."""
+    """The default 3- and 4-point plans around the home pose lie in the default workspace
+    (the paper's box and the reach sphere, 2 cm inside) and are reachable with the home
+    orientation; the triangle at full size (+-8 cm), the tetrahedron at least +-5 cm."""
     home = kinematics.HOME_POSE
+    ws = WorkspaceSettings()
     for n in (3, 4):
-        points = plan_points(n, (home[0], home[1], home[2]))
+        points = plan_points(
+            n,
+            (home[0], home[1], home[2]),
+            box_min=ws.box_min,
+            box_max=ws.box_max,
+            reach_center=ws.reach_center,
+            reach_radius=ws.reach_radius,
+        )
         for p in points:
             assert -0.4 < p[0] < 0.4 and 0.1 < p[1] < 0.7 and 0.0 < p[2] < 0.5
             assert kinematics.reachable((*p, *home[3:]), kinematics.HOME_Q)
-        assert max(math.dist(p, home[:3]) for p in points) == pytest.approx(
-            0.08 if n == 3 else 0.08 * math.sqrt(3.0)
-        )
+            assert math.dist(p, ws.reach_center) <= ws.reach_radius - 0.02
+        reach = max(math.dist(p, home[:3]) for p in points)
+        if n == 3:
+            assert reach == pytest.approx(0.08)  # full size
+        else:
+            assert reach >= 0.05 * math.sqrt(3.0)  # cube corners, shrunk at most to +-5 cm
 
 
 def test_plans_shrink_to_fit_a_tight_box_or_refuse() -> None:
-    """Against a box edge 6 cm away the pattern halves to +-4 cm; with no room it is refused."""
+    """Against a box edge 6 cm away the pattern shrinks (by 0.8 per step) to +-5.1 cm; with no
+    room at all it is refused."""
     center = (0.0, 0.3, 0.2)
     points = plan_points(3, center, box_min=(-0.4, 0.1, 0.0), box_max=(0.08, 0.7, 0.5))
-    assert max(p[0] for p in points) == pytest.approx(0.04)
+    assert max(p[0] for p in points) == pytest.approx(0.08 * 0.8**2)
     with pytest.raises(CalibrationError, match="fits the workspace"):
         plan_points(3, center, box_min=(-0.01, 0.29, 0.19), box_max=(0.01, 0.31, 0.21))
 
@@ -441,7 +467,7 @@ def test_plans_shrink_to_fit_a_tight_box_or_refuse() -> None:
 def test_plans_honour_the_acceptance_check() -> None:
     """A point refused by ``accept`` (e.g. no inverse kinematics) shrinks the pattern."""
     points = plan_points(2, (0.0, 0.3, 0.2), accept=lambda p: abs(p[0]) <= 0.05)
-    assert max(abs(p[0]) for p in points) == pytest.approx(0.04)
+    assert max(abs(p[0]) for p in points) == pytest.approx(0.08 * 0.8**3)
 
 
 # ---------------------------------------------------------------------------- operator model
