@@ -11,11 +11,12 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY teleop ./teleop
 RUN pip install --no-cache-dir . \
-    && useradd --create-home --uid 10001 teleop \
+    && groupadd --gid 10001 teleop \
+    && useradd --create-home --uid 10001 --gid 10001 teleop \
     && mkdir -p /var/lib/teleop/sessions \
     && chown -R teleop:teleop /var/lib/teleop
 
 COPY settings.toml /etc/teleop/settings.toml
-USER teleop
+USER 10001:10001
 WORKDIR /var/lib/teleop
 CMD ["teleop", "run", "--config", "/etc/teleop/settings.toml"]
