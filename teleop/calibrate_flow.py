@@ -905,6 +905,21 @@ class FlowOptions:
     tracking_timeout_s: float = 5.0
     progress_interval_s: float = 0.5
 
+    def __post_init__(self) -> None:
+        bounds = {
+            "move_speed_m_s": (self.move_speed_m_s, 1.0),  # UR3e tool speed limit
+            "move_accel_m_s2": (self.move_accel_m_s2, 5.0),
+            "max_approach_m": (self.max_approach_m, 1.0),
+            "spread_m": (self.spread_m, 0.2),
+            "rtde_frequency": (self.rtde_frequency, 500.0),
+            "tcp_period_s": (self.tcp_period_s, 1.0),
+            "tracking_timeout_s": (self.tracking_timeout_s, 600.0),
+            "progress_interval_s": (self.progress_interval_s, 60.0),
+        }
+        for name, (value, upper) in bounds.items():
+            if not (math.isfinite(value) and 0.0 < value <= upper):
+                raise ValueError(f"{name} must be in (0, {upper:g}], got {value!r}")
+
 
 @dataclass(frozen=True, slots=True)
 class ArmCalibration:
@@ -1294,10 +1309,23 @@ async def calibrate(
             )
         return results
     finally:
-        client_task.cancel()
-        with contextlib.suppress(BaseException):
-            await client_task
+        await _stop_task(client_task)
         await asyncio.gather(*(link.close() for link in links.values()))
+
+
+async def _stop_task(task: asyncio.Task[None]) -> None:
+    """Cancel ``task`` and wait for it, re-cancelling until it is done.
+
+    Once is not always enough: on Python 3.11 ``asyncio.wait_for`` (which the tracking client
+    uses to read the header) can drop a cancellation that arrives just as the awaited
+    message does, and the task then runs on.
+    """
+    while not task.done():
+        task.cancel()
+        await asyncio.wait({task}, timeout=0.5)
+    if not task.cancelled():
+        with contextlib.suppress(BaseException):
+            task.result()
 
 
 def _load_settings(config: str | None) -> Settings:

@@ -36,8 +36,8 @@ pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[2]
 # Addresses of their own, so other suites' simulators on 127.0.0.1/.2 never collide.
-HOSTS: dict[ArmName, str] = {"left": "127.0.0.61", "right": "127.0.0.62"}
-NOBODY = "127.0.0.63"  # no controller here
+HOSTS: dict[ArmName, str] = {"left": "127.0.61.1", "right": "127.0.61.2"}
+NOBODY = "127.0.61.3"  # no controller here
 FAST = FlowOptions(move_speed_m_s=0.5, move_accel_m_s2=2.0, return_to_start=False)
 BOX = 0.08  # the calibrated region: +-8 cm around the home pose (robot base frame)
 
@@ -286,7 +286,7 @@ def test_no_tracking_service_is_a_one_line_error_naming_the_url(tmp_path: Path) 
     """``teleop calibrate`` with nothing listening at tracking.url exits 1 with one line on
     stderr that names the URL, and writes no calibration."""
     url = f"ws://127.0.0.1:{free_port()}/v6.json"
-    config = write_config(tmp_path, url, {"left": NOBODY, "right": "127.0.0.64"})
+    config = write_config(tmp_path, url, {"left": NOBODY, "right": "127.0.61.4"})
     proc = run_cli(tmp_path, "calibrate", "--config", str(config), "--arm", "both")
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()
@@ -304,7 +304,7 @@ def test_an_unreachable_arm_is_a_one_line_error_naming_its_host(tmp_path: Path) 
         return TrackingSimulator(port=0, motion="still", drop_prob=0.0)
 
     with in_thread(make) as tracker:
-        config = write_config(tmp_path, tracker.url, {"left": NOBODY, "right": "127.0.0.64"})
+        config = write_config(tmp_path, tracker.url, {"left": NOBODY, "right": "127.0.61.4"})
         proc = run_cli(tmp_path, "calibrate", "--config", str(config), "--arm", "left")
     assert proc.returncode == 1
     lines = proc.stderr.strip().splitlines()

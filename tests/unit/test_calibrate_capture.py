@@ -17,6 +17,7 @@ from teleop.calibrate_flow import (
     Capture,
     CaptureSettings,
     DoublePinch,
+    FlowOptions,
     StableWindowCapture,
     calibration_offsets,
     fit_lines,
@@ -401,6 +402,17 @@ def test_capture_settings_refuse_bad_values(field: str, value: object, match: st
     """Each implausible setting is refused with its name in the message."""
     with pytest.raises(ValueError, match=match):
         CaptureSettings(**{field: value})  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("move_speed_m_s", 2.0), ("move_accel_m_s2", 0.0), ("spread_m", 0.5), ("tcp_period_s", -1.0)],
+)
+def test_flow_options_refuse_implausible_motion(field: str, value: float) -> None:
+    """A too fast or zero motion profile, an oversized pattern or a negative period are
+    refused before anything moves."""
+    with pytest.raises(ValueError, match=field):
+        FlowOptions(**{field: value})  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------------------- point plans
