@@ -1105,9 +1105,7 @@ async def _capture_point(
         shared.captures.pop(arm, None)
         shared.waiters.pop(arm, None)
         shared.progress.pop(arm, None)
-        poller.cancel()
-        with contextlib.suppress(BaseException):
-            await poller
+        await _stop_task(poller)
 
 
 async def _calibrate_arm(
