@@ -93,7 +93,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from teleop.calibrate_flow import run_calibrate
 
     return run_calibrate(
-        config=args.config, arm=args.arm, points=args.points, trigger=args.trigger, out_dir=args.out
+        config=args.config,
+        arm=args.arm,
+        points=args.points,
+        trigger=args.trigger,
+        out_dir=args.out,
+        move=args.move,
+        timeout_s=args.timeout,
     )
 
 
@@ -137,6 +143,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--trigger", choices=["still", "pinch"], default="still")
     p.add_argument("--config")
     p.add_argument("--out", help="directory for the calibration files")
+    moving = p.add_mutually_exclusive_group()
+    moving.add_argument(
+        "--move",
+        dest="move",
+        action="store_true",
+        default=None,
+        help="move the arm to each calibration point (default on loopback hosts)",
+    )
+    moving.add_argument(
+        "--manual",
+        dest="move",
+        action="store_false",
+        help="never move the arm: the operator jogs it to each point",
+    )
+    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for each capture")
 
     p = sub.add_parser("replay", help="feed a recording through the pipeline offline")
     p.add_argument("source")

@@ -189,9 +189,8 @@ class ControlServer:
         probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         probe.setblocking(False)
         try:
-            await asyncio.wait_for(
-                asyncio.get_running_loop().sock_connect(probe, os.fspath(path)), 1.0
-            )
+            async with asyncio.timeout(1.0):
+                await asyncio.get_running_loop().sock_connect(probe, os.fspath(path))
         except (ConnectionRefusedError, FileNotFoundError):
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(path)  # stale: nobody listens
@@ -223,6 +222,11 @@ class ControlServer:
         task = asyncio.current_task()
         assert task is not None
         if len(self._clients) >= self.max_clients:
+            # Read the pending request first (briefly): closing with unread data makes the
+            # kernel reset the connection, and the client might never see the answer.
+            with contextlib.suppress(TimeoutError, ValueError, ConnectionError):
+                async with asyncio.timeout(0.2):
+                    await reader.readline()
             await self._send(writer, _error(f"busy: already {self.max_clients} clients connected"))
             await self._close_writer(writer)
             return
@@ -240,7 +244,8 @@ class ControlServer:
     async def _requests(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         while True:
             try:
-                line = await asyncio.wait_for(reader.readline(), self.read_timeout_s)
+                async with asyncio.timeout(self.read_timeout_s):
+                    line = await reader.readline()
             except TimeoutError:
                 await self._send(
                     writer,
@@ -279,7 +284,8 @@ class ControlServer:
         try:
             result = self._handler(cmd)
             if inspect.isawaitable(result):
-                result = await asyncio.wait_for(result, self.handler_timeout_s)
+                async with asyncio.timeout(self.handler_timeout_s):
+                    result = await result
         except TimeoutError:
             log.error("control command %r: handler did not answer in time", cmd)
             return _error(f"the daemon did not answer {cmd!r} within {self.handler_timeout_s:g} s")
@@ -302,12 +308,14 @@ class ControlServer:
             log.error("control response not JSON-able: %s", exc)
             data = json.dumps(_error(f"internal error: response is not JSON-able ({exc})"))
         writer.write(data.encode("utf-8") + b"\n")
-        await asyncio.wait_for(writer.drain(), self.write_timeout_s)
+        async with asyncio.timeout(self.write_timeout_s):
+            await writer.drain()
 
     async def _close_writer(self, writer: asyncio.StreamWriter) -> None:
         writer.close()
         with contextlib.suppress(Exception, asyncio.CancelledError):
-            await asyncio.wait_for(writer.wait_closed(), self.write_timeout_s)
+            async with asyncio.timeout(self.write_timeout_s):
+                await writer.wait_closed()
 
 
 def send_command(path: str | os.PathLike[str], cmd: str, timeout: float = 2.0) -> dict[str, Any]:

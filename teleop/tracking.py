@@ -826,7 +826,10 @@ class TrackingClient:
         return _Outcome(linked, reason, refused)
 
     async def _read_header(self, ws: ClientConnection) -> Header | None:
-        raw = await asyncio.wait_for(ws.recv(), timeout=self.open_timeout_s)
+        # asyncio.timeout, not wait_for: on 3.11 wait_for can swallow a cancellation that
+        # arrives together with the header, and the daemon's shutdown would hang.
+        async with asyncio.timeout(self.open_timeout_s):
+            raw = await ws.recv()
         try:
             message = parse_message(raw, time.monotonic_ns(), self.limits)
         except FrameError as exc:
