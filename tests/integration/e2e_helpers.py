@@ -43,6 +43,9 @@ from teleop.watchdog import SafetyState
 
 REPO = Path(__file__).resolve().parents[2]
 F64 = NDArray[np.float64]
+# Start-up to RUN takes ~0.3 s on an idle machine; the shared test machine under other suites'
+# load has needed several seconds (simulator and ur_rtde start-up).
+START_TIMEOUT_S = 12.0
 
 # ---------------------------------------------------------------------------------- settings
 

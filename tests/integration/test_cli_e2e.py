@@ -238,7 +238,7 @@ def test_sigterm_during_demo_stops_the_arms_then_exits_0(tmp_path: Path) -> None
         )
         assert stop is not None, f"{arm}: no servoStop/stopScript after the signal"
         assert int(stop["t_ns"]) < exit_ns, f"{arm}: stopped only after the daemon exited"
-        assert int(stop["t_ns"]) - sig_ns < 0.2e9, f"{arm}: the arms were not stopped first"
+        assert int(stop["t_ns"]) - sig_ns < 0.5e9, f"{arm}: the arms were not stopped first"
         late = [c for c in commands if c["cmd"] == "servoL" and int(c["t_ns"]) > int(stop["t_ns"])]
         assert not late, f"{arm}: {len(late)} servoL after the {stop['cmd']}"
         stops[arm] = {

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 from e2e_helpers import (
+    START_TIMEOUT_S,
     StateLog,
     URSim,
     both_in,
@@ -198,7 +199,7 @@ def test_tracking_killed_freezes_both_arms_and_recovers_without_a_jump(tmp_path:
         tracking = tracking_process(tmp_path, port, "sweep", name="tracking-1")
         try:
             async with running_service(settings, tmp_path, poll=log) as service:
-                await wait_until(lambda: both_in(service, RUN), 8.0, "both arms in RUN")
+                await wait_until(lambda: both_in(service, RUN), START_TIMEOUT_S, "both arms in RUN")
                 await asyncio.sleep(1.0)
                 kill_ns = time.monotonic_ns()
                 await asyncio.to_thread(tracking.kill)
@@ -238,7 +239,7 @@ def test_silent_tracking_freezes_on_the_occlusion_timeout(tmp_path: Path) -> Non
         tracking = tracking_process(tmp_path, port, "sweep")
         try:
             async with running_service(settings, tmp_path, poll=log) as service:
-                await wait_until(lambda: both_in(service, RUN), 8.0, "both arms in RUN")
+                await wait_until(lambda: both_in(service, RUN), START_TIMEOUT_S, "both arms in RUN")
                 await asyncio.sleep(1.0)
                 stop_ns = time.monotonic_ns()
                 os.kill(tracking.pid, signal.SIGSTOP)
@@ -289,7 +290,7 @@ def test_halt_gesture_stops_both_arms_within_50_ms_and_palm_up_resumes(tmp_path:
         ) as sim:
             settings = build_settings(settings_data(url=sim.url, hosts=HOSTS_A, workdir=tmp_path))
             async with running_service(settings, tmp_path, poll=log) as service:
-                await wait_until(lambda: both_in(service, RUN), 8.0, "both arms in RUN")
+                await wait_until(lambda: both_in(service, RUN), START_TIMEOUT_S, "both arms in RUN")
                 await wait_until(lambda: both_in(service, HALT), 5.0, "the halt gesture")
                 await wait_until(lambda: both_in(service, RUN), 5.0, "the resume gesture")
                 # Through the work after the resume (motion time 5.8-7.3 s).
@@ -387,7 +388,7 @@ def test_target_pinned_at_the_boundary_for_1_s_triggers_a_protective_stop(tmp_pa
                 settings_data(url=sim.url, hosts=HOSTS_A, workdir=tmp_path, overrides=overrides)
             )
             async with running_service(settings, tmp_path) as service:
-                await wait_until(lambda: both_in(service, RUN), 8.0, "both arms in RUN")
+                await wait_until(lambda: both_in(service, RUN), START_TIMEOUT_S, "both arms in RUN")
                 await wait_until(lambda: both_in(service, PSTOP), 6.0, "the protective stop")
                 await asyncio.sleep(0.3)
                 assert both_in(service, PSTOP), states(service)
@@ -477,7 +478,7 @@ def test_controller_protective_stop_is_followed_then_reset_and_resumed(tmp_path:
         async with TrackingSimulator("127.0.0.1", 0, motion="sweep", rate_hz=120) as sim:
             settings = build_settings(settings_data(url=sim.url, hosts=HOSTS_B, workdir=tmp_path))
             async with running_service(settings, tmp_path, poll=log) as service:
-                await wait_until(lambda: both_in(service, RUN), 8.0, "both arms in RUN")
+                await wait_until(lambda: both_in(service, RUN), START_TIMEOUT_S, "both arms in RUN")
                 await asyncio.sleep(0.5)
                 inject_ns = time.monotonic_ns()
                 reply = await asyncio.to_thread(sims["left"].dashboard, "sim protective stop")
@@ -543,7 +544,7 @@ def test_killed_controller_halts_the_other_arm_and_the_restarted_one_waits(tmp_p
         async with TrackingSimulator("127.0.0.1", 0, motion="sweep", rate_hz=120) as sim:
             settings = build_settings(settings_data(url=sim.url, hosts=HOSTS_B, workdir=tmp_path))
             async with running_service(settings, tmp_path, poll=log) as service:
-                await wait_until(lambda: both_in(service, RUN), 8.0, "both arms in RUN")
+                await wait_until(lambda: both_in(service, RUN), START_TIMEOUT_S, "both arms in RUN")
                 await asyncio.sleep(0.5)
                 marks["kill"] = time.monotonic_ns()
                 await asyncio.to_thread(sims["left"].kill)
