@@ -293,36 +293,54 @@ def speed_on_grid(
 
 
 def motion_onsets(
-    grid: ArrayLike, speed: ArrayLike, *, threshold: float, rest_s: float
+    grid: ArrayLike,
+    speed: ArrayLike,
+    *,
+    threshold: float,
+    rest_s: float,
+    confirm: float = 1.0,
 ) -> FloatArray:
     """Times at which ``speed`` rises above ``threshold`` after at least ``rest_s`` at rest.
 
-    "At rest" means every (non-NaN) sample of the preceding ``rest_s`` is at or below
-    ``threshold``; a NaN (gap) ends a rest period. The crossing time is interpolated linearly
-    between the two grid points that straddle it.
+    An *excursion* is a run of consecutive samples above ``threshold``; it is a *motion* when
+    its peak reaches ``confirm × threshold`` (``confirm`` >= 1). "At rest" means no motion and
+    no NaN (a sampling gap) during the preceding ``rest_s``: every non-NaN sample there is at
+    or below ``threshold`` except inside excursions that stayed below ``confirm ×
+    threshold``, which are tracking jitter, not motion, and neither count as onsets nor end a
+    rest. With ``confirm = 1`` every excursion is a motion (the plain definition). The onset
+    of a motion is its upward crossing of ``threshold``, interpolated linearly between the two
+    grid points that straddle it.
     """
+    if confirm < 1.0:
+        raise ValueError(f"confirm must be >= 1, got {confirm}")
     g = np.asarray(grid, dtype=np.float64).ravel()
     v = np.asarray(speed, dtype=np.float64).ravel()
     if g.size < 2:
         return np.empty(0)
     valid = np.isfinite(v)
-    below = valid & (v <= threshold)
     above = valid & (v > threshold)
-    rises = np.flatnonzero(above[1:] & below[:-1]) + 1
-    if rises.size == 0:
+    edges = np.diff(np.concatenate(([0], above.astype(np.int8), [0])))
+    starts = np.flatnonzero(edges == 1)
+    stops = np.flatnonzero(edges == -1)  # exclusive
+    if starts.size == 0:
         return np.empty(0)
-    # For every index, the first index of the run of "below" samples that contains it.
     idx = np.arange(g.size)
-    first_of_run = below & ~np.concatenate(([False], below[:-1]))
-    run_start = np.maximum.accumulate(np.where(first_of_run, idx, 0))
+    # For every index, the index of the last NaN at or before it (-1 when none).
+    last_nan = np.maximum.accumulate(np.where(valid, -1, idx))
+    level = confirm * threshold
+    quiet_from = 0  # first index after the last motion
     out: list[float] = []
-    for i in rises.tolist():
+    for i, stop in zip(starts.tolist(), stops.tolist(), strict=True):
+        if float(np.max(v[i:stop])) < level:
+            continue  # jitter: neither an onset nor the end of a rest
         j = i - 1
-        if g[j] - g[run_start[j]] + 1e-12 < rest_s:
-            continue
-        v0, v1 = v[j], v[i]
-        frac = (threshold - v0) / (v1 - v0) if v1 != v0 else 0.0
-        out.append(float(g[j] + frac * (g[i] - g[j])))
+        if j >= 0 and valid[j]:
+            rest_from = max(quiet_from, int(last_nan[j]) + 1)
+            if g[j] - g[rest_from] + 1e-12 >= rest_s:
+                v0, v1 = v[j], v[i]
+                frac = (threshold - v0) / (v1 - v0) if v1 != v0 else 0.0
+                out.append(float(g[j] + frac * (g[i] - g[j])))
+        quiet_from = stop
     return np.asarray(out, dtype=np.float64)
 
 

@@ -45,11 +45,18 @@ class AnalysisConfig:
     ``gain``: robot mm per hand mm for the TCP onset threshold; None estimates it per arm from
     ``/target`` ``hand_position`` against the raw palm (:func:`metrics.estimate_gain`).
     ``tcp_onset_mm_s``: None means ``hand_onset_mm_s × gain``, so both onsets are the same
-    fraction of the same motion.
+    fraction of the same motion. ``onset_confirm``: an excursion above an onset threshold is a
+    motion only when its peak reaches ``onset_confirm ×`` that threshold; smaller ones are
+    tracking jitter (a still hand's apparent speed reaches 50-80 mm/s with the measured Leap
+    jitter) and neither start a response nor end a rest (:func:`metrics.motion_onsets`).
+    ``settle_half_window_s``: the half window of the speeds that decide whether a telemetry
+    sample is settled (longer than ``speed_half_window_s``: the settle test must see through
+    jitter, which over ±30 ms looks like 15-25 mm/s of motion of a still hand at gain 1.5).
     """
 
     hand_onset_mm_s: float = 50.0
     hand_rest_s: float = 0.2
+    onset_confirm: float = 2.0
     tcp_onset_mm_s: float | None = None
     tcp_rest_s: float = 0.1
     gain: float | None = None
@@ -58,6 +65,7 @@ class AnalysisConfig:
     max_gap_s: float = 0.1
     response_window_s: float = 1.0
     settle_speed_mm_s: float = 20.0
+    settle_half_window_s: float = 0.1
     settle_min_s: float = 0.3
     xcorr_dt_s: float = 0.002
     xcorr_max_lag_s: float = 0.25
@@ -244,8 +252,12 @@ def _response(
         half_window_s=cfg.speed_half_window_s,
         max_gap_s=cfg.max_gap_s,
     )
-    on_h = m.motion_onsets(gh, vh, threshold=cfg.hand_onset_mm_s, rest_s=cfg.hand_rest_s)
-    on_t = m.motion_onsets(gt, vt, threshold=tcp_thr, rest_s=cfg.tcp_rest_s)
+    on_h = m.motion_onsets(
+        gh, vh, threshold=cfg.hand_onset_mm_s, rest_s=cfg.hand_rest_s, confirm=cfg.onset_confirm
+    )
+    on_t = m.motion_onsets(
+        gt, vt, threshold=tcp_thr, rest_s=cfg.tcp_rest_s, confirm=cfg.onset_confirm
+    )
     when, delays = m.match_onsets(on_h, on_t, window_s=cfg.response_window_s)
     detail.update(hand_onsets=on_h, tcp_onsets=on_t, response_at_s=when)
     return int(on_h.size), int(on_t.size), delays * 1e3, detail
@@ -265,7 +277,7 @@ def _errors(
     # A telemetry sample is excluded when either bracketing target was clamped.
     idx = np.clip(np.searchsorted(tm, tt, side="right"), 1, tm.size - 1)
     clamped = tgt.clamped[idx - 1] | tgt.clamped[idx]
-    h = cfg.speed_half_window_s
+    h = cfg.settle_half_window_s
     v_ref = m.speed_at(tm, tgt.hand_position * 1e3, tt, half_window_s=h, max_gap_s=cfg.max_gap_s)
     v_tcp = m.speed_at(tt, tcp, tt, half_window_s=h, max_gap_s=cfg.max_gap_s)
     with np.errstate(invalid="ignore"):
