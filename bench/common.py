@@ -11,6 +11,7 @@ import asyncio
 import math
 import os
 import sys
+import threading
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -99,6 +100,51 @@ def cpu_seconds(pid: int | str = "self") -> float:
 def rss_bytes(pid: int | str = "self") -> int:
     """Resident set size of a process from ``/proc/<pid>/statm``, bytes."""
     return int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * _PAGE
+
+
+def thread_cpu_seconds() -> dict[int, float]:
+    """CPU time of each thread of this process (``/proc/self/task``), by native thread id, s."""
+    out: dict[int, float] = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            out[int(tid)] = cpu_seconds(f"self/task/{tid}")
+        except (OSError, ValueError, IndexError):
+            continue  # the thread ended meanwhile
+    return out
+
+
+def thread_group(native_id: int) -> str:
+    """A label for one of this process's threads: the event loop (main thread), the arm
+    writers, the recorder, other Python threads, or native (threads Python did not start:
+    ur_rtde's receive threads)."""
+    if native_id == threading.main_thread().native_id:
+        return "event loop"
+    for thread in threading.enumerate():
+        if thread.native_id == native_id:
+            if thread.name.startswith("arm-"):
+                return "arm writers"
+            if thread.name.startswith("teleop-recorder"):
+                return "recorder"
+            return "other Python threads"
+    return "native (ur_rtde)"
+
+
+class ThreadCpuMeter:
+    """CPU use per thread group of this process over a window, in % of one core."""
+
+    def __init__(self) -> None:
+        self._t0 = time.monotonic()
+        self._c0 = thread_cpu_seconds()
+
+    def percent(self) -> dict[str, float]:
+        """% of one core per :func:`thread_group` since construction (threads that started
+        during the window count from zero)."""
+        wall = time.monotonic() - self._t0
+        out: dict[str, float] = {}
+        for tid, c in thread_cpu_seconds().items():
+            group = thread_group(tid)
+            out[group] = out.get(group, 0.0) + 100.0 * (c - self._c0.get(tid, 0.0)) / wall
+        return out
 
 
 class CpuMeter:

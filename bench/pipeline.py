@@ -69,6 +69,7 @@ import numpy as np
 from bench.common import (
     CpuMeter,
     Row,
+    ThreadCpuMeter,
     load_average,
     loop_lag_ms,
     progress,
@@ -104,6 +105,13 @@ CPU_120_PERCENT = 5.0
 RESPONSE_MS = 60.0
 CONTROLLER_HZ = 500.0
 RSS_SLOPE_MB_PER_MIN = 1.0
+THREAD_GROUPS = (
+    "event loop",
+    "arm writers",
+    "recorder",
+    "native (ur_rtde)",
+    "other Python threads",
+)
 
 
 @dataclass(frozen=True)
@@ -159,6 +167,7 @@ class RunResult:
     frames_sent: int = 0
     intake_dropped: int = 0
     cpu_percent: float = math.nan
+    thread_cpu_percent: dict[str, float] = field(default_factory=dict)
     sims_cpu_percent: list[float] = field(default_factory=list)
     lag_with_ms: list[float] = field(default_factory=list)
     lag_without_ms: list[float] = field(default_factory=list)
@@ -278,6 +287,7 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
         skew0 = len(m.skew_ms)
         frames0, dropped0 = m.frames, service.intake.dropped
         meter = CpuMeter(["self", *sim_pids])
+        thread_meter = ThreadCpuMeter()
         t0 = time.monotonic()
         t0_ns = time.monotonic_ns()
         if sc.rss:
@@ -291,6 +301,7 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
         t1_ns = time.monotonic_ns()
         wall = (t1_ns - t0_ns) / 1e9
         cpu = meter.percent()
+        res.thread_cpu_percent = thread_meter.percent()
         res.cpu_percent, res.sims_cpu_percent = cpu[0], cpu[1:]
         res.window_ns = (t0_ns, t1_ns)
         for a in ARM_NAMES:
@@ -716,25 +727,36 @@ def servo_floor_ms(
 
 
 def _rss_rows(res: RunResult, quick: bool) -> list[Row]:
+    """RSS after the warm-up and at the end, and the slope over the last 40 % of the run.
+
+    The service's metric deques (100 000 latencies per arm and skews) and the writers'
+    lateness deques fill during the first ~2 minutes at 1 kHz and then stop growing, so the
+    slope is judged only in the full run, whose last 40 % comes after they are full.
+    """
     if len(res.rss) < 4:
         return []
     t = np.array([s for s, _ in res.rss])
     mb = np.array([b for _, b in res.rss]) / 2**20
-    half = t >= t[-1] / 2
-    slope = float(np.polyfit(t[half], mb[half], 1)[0]) * 60.0 if half.sum() >= 3 else math.nan
+    tail = t >= 0.6 * t[-1]
+    slope = float(np.polyfit(t[tail], mb[tail], 1)[0]) * 60.0 if tail.sum() >= 3 else math.nan
     minutes = t[-1] / 60.0
+    slope_row = row(
+        "RSS slope, last 40 % of the run @1000 Hz",
+        slope,
+        "MiB/min",
+        le=None if quick else RSS_SLOPE_MB_PER_MIN,
+        goal=(
+            "judged in the full run (buffers still filling)"
+            if quick
+            else f"<= {RSS_SLOPE_MB_PER_MIN:g} MiB/min (no growth)"
+        ),
+        digits=2,
+    )
     return [
         row("RSS after warm-up @1000 Hz", float(mb[0]), "MiB", digits=1),
         row(f"RSS after {minutes:.1f} min @1000 Hz", float(mb[-1]), "MiB", digits=1),
         row("RSS growth over the run @1000 Hz", float(mb[-1] - mb[0]), "MiB", digits=2),
-        row(
-            "RSS slope, second half of the run",
-            slope,
-            "MiB/min",
-            le=RSS_SLOPE_MB_PER_MIN,
-            goal=f"<= {RSS_SLOPE_MB_PER_MIN:g} MiB/min (no growth)",
-            digits=2,
-        ),
+        slope_row,
     ]
 
 
@@ -804,6 +826,15 @@ def rows_for(results: dict[str, RunResult], quick: bool) -> list[Row]:
                     digits=2,
                 )
             )
+            for group in THREAD_GROUPS:
+                rows.append(
+                    row(
+                        f"  of which {group}",
+                        res.thread_cpu_percent.get(group, 0.0),
+                        "%",
+                        digits=2,
+                    )
+                )
             rows.append(
                 row(f"simulators' CPU {at} (context)", sum(res.sims_cpu_percent), "%", digits=1)
             )
