@@ -89,6 +89,7 @@ class GripperReport:
     spurious: int  # commands not matched to a transition
     command_latency_ms: Stats  # sent_ns − gesture_ns
     actuation_ms: Stats  # done_ns − sent_ns
+    sync_commands: int = 0  # the first command, matching the hand's initial state (not counted)
 
 
 @dataclass
@@ -300,6 +301,16 @@ def _errors(
     return windows, per_win, per_trk, detail
 
 
+def _initial_grab_state(grab: F64, cfg: AnalysisConfig) -> str | None:
+    """The command matching the first grab sample outside the hysteresis band, or None."""
+    for v in grab.tolist():
+        if math.isfinite(v) and v >= cfg.grab_close:
+            return "close"
+        if math.isfinite(v) and v <= cfg.grab_open:
+            return "open"
+    return None
+
+
 def _gripper(hand: HandTrack, data: ArmData, clock: _Clock, cfg: AnalysisConfig) -> GripperReport:
     g = data.gripper
     keep = hand.confidence >= cfg.grip_min_confidence
@@ -311,6 +322,14 @@ def _gripper(hand: HandTrack, data: ArmData, clock: _Clock, cfg: AnalysisConfig)
     )
     sent = clock.s(g.sent_ns)
     used = np.zeros(len(g), dtype=bool)
+    # The grip detector synchronises the gripper with the hand: its first command matches the
+    # hand's initial state and answers no transition. It is neither counted nor spurious.
+    sync = 0
+    initial = _initial_grab_state(hand.grab[keep], cfg)
+    first_transition = trans[0][0] if trans else math.inf
+    if len(g) and g.command[0] == initial and sent[0] < first_transition - 0.1:
+        used[0] = True
+        sync = 1
     matched = 0
     for t, kind in trans:
         for i in range(len(g)):
@@ -321,16 +340,18 @@ def _gripper(hand: HandTrack, data: ArmData, clock: _Clock, cfg: AnalysisConfig)
                 matched += 1
                 break
     n_tr = len(trans)
+    commands = len(g) - sync
     return GripperReport(
-        commands=len(g),
-        commands_ok=int(np.sum(g.ok)),
+        commands=commands,
+        commands_ok=int(np.sum(g.ok[sync:])),
         gesture_transitions=n_tr,
         matched=matched,
-        reliability=(len(g) / n_tr) if n_tr else None,
+        reliability=(commands / n_tr) if n_tr else None,
         matched_fraction=(matched / n_tr) if n_tr else None,
         spurious=int(len(g) - np.sum(used)),
-        command_latency_ms=describe((g.sent_ns - g.gesture_ns) / 1e6),
-        actuation_ms=describe((g.done_ns - g.sent_ns) / 1e6),
+        command_latency_ms=describe((g.sent_ns[sync:] - g.gesture_ns[sync:]) / 1e6),
+        actuation_ms=describe((g.done_ns[sync:] - g.sent_ns[sync:]) / 1e6),
+        sync_commands=sync,
     )
 
 
@@ -593,8 +614,8 @@ def format_report(report: Report) -> str:
         (
             "gripper: commands / gesture transitions",
             "",
-            f"{lg.commands} / {lg.gesture_transitions}",
-            f"{rg.commands} / {rg.gesture_transitions}",
+            _grip_counts(lg),
+            _grip_counts(rg),
         )
     )
     rows.append(("gripper: detection reliability", "%", _pct(lg.reliability), _pct(rg.reliability)))
@@ -648,6 +669,11 @@ def format_report(report: Report) -> str:
         out.append("notes:")
         out += [f"  - {n}" for n in report.notes]
     return "\n".join(out) + "\n"
+
+
+def _grip_counts(g: GripperReport) -> str:
+    sync = f" (+{g.sync_commands} sync)" if g.sync_commands else ""
+    return f"{g.commands} / {g.gesture_transitions}{sync}"
 
 
 def _pair(a: ArmReport) -> str:

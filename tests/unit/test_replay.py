@@ -228,6 +228,11 @@ def test_mcap_session_replays_and_writes_an_analyzable_session(tmp_path: Path) -
     assert np.linalg.norm(right[-1] - right[0]) * 1e3 < 5.0
     report = analyze(session)
     assert report.arms["left"].gain == pytest.approx(1.5, rel=0.02)
+    # The grip detector's first command synchronises the gripper with the open hand: the
+    # toolkit neither counts it as a response to a gesture nor as spurious.
+    assert s.grips["left"] == {"open": 1}
+    grip = report.arms["left"].gripper
+    assert (grip.sync_commands, grip.commands, grip.spurious) == (1, 0, 0)
     assert report.stats_last is not None and report.stats_last["processed"] == 150
 
 
