@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import math
 import os
@@ -200,8 +201,22 @@ def ur_sims(workdir: Path, hosts: Mapping[ArmName, str]) -> Iterator[dict[ArmNam
             raise errors[0]
         yield sims
     finally:
+        collect_drivers()
         for sim in sims.values():
             sim.stop()
+
+
+def collect_drivers() -> float:
+    """Destroy what a finished daemon left in reference cycles, now; returns the seconds taken.
+
+    The service and its writers reference each other (callbacks), so their ur_rtde interfaces
+    are only freed by the cyclic garbage collector, at some later moment. Destroying an
+    interface holds the GIL for about 0.5 s; left to chance that would stall whatever test runs
+    next, so each test pays for its own here.
+    """
+    start = time.monotonic()
+    gc.collect()
+    return time.monotonic() - start
 
 
 def tracking_process(

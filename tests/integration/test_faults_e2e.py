@@ -655,7 +655,7 @@ def test_killed_daemon_is_stopped_by_the_robot_side_watchdog(tmp_path: Path) -> 
                 20.0,
                 "servoL on both controllers",
             )
-            time.sleep(1.0)
+            time.sleep(0.3)  # streaming; short, so a stall of the loaded machine rarely intrudes
             assert daemon.poll() is None, (tmp_path / "daemon.out").read_text()
             kill_ns = time.monotonic_ns()
             daemon.kill()
