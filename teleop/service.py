@@ -204,6 +204,7 @@ class Service:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._grip_pools: dict[ArmName, concurrent.futures.ThreadPoolExecutor] = {}
         self._pending_skew: dict[int, int] = {}
+        self._occlusion_timer: asyncio.TimerHandle | None = None
         self.started = asyncio.Event()
         self.exit_code: int | None = None
 
@@ -404,7 +405,7 @@ class Service:
     async def _watchdog_task(self) -> None:
         while True:
             await asyncio.sleep(0.005)
-            self._apply(self.engine.tick(self._now()))
+            self._tick_now()
 
     async def _metrics_task(self) -> None:
         interval = self.settings.logging.metrics_interval_s
@@ -446,12 +447,28 @@ class Service:
         self.metrics.frames += 1
         now = self._now()
         out = self.engine.on_frame(frame, now)
+        self._schedule_occlusion_check(now)
         for arm, mapped in out.targets.items():
             self.writers[arm].set_target(Target(mapped.pose, frame.id, frame.received_ns))
         self._apply(out.transitions)
         self._record_frame(frame, out)
         for arm, command in out.grips.items():
             self._grip(arm, command, frame.received_ns)
+
+    def _schedule_occlusion_check(self, now: float) -> None:
+        """Tick the watchdog right when this frame's occlusion timeout runs out.
+
+        The periodic 5 ms tick alone would freeze up to 5 ms late; a timer per frame (the
+        previous one cancelled) makes FREEZE land within a fraction of a millisecond.
+        """
+        assert self._loop is not None
+        if self._occlusion_timer is not None:
+            self._occlusion_timer.cancel()
+        deadline = now + self.settings.safety.occlusion_timeout_s + 0.0002
+        self._occlusion_timer = self._loop.call_at(deadline, self._tick_now)
+
+    def _tick_now(self) -> None:
+        self._apply(self.engine.tick(self._now()))
 
     def _record_frame(self, frame: Frame, out: EngineOutput) -> None:
         if self.recorder is None:

@@ -92,6 +92,9 @@ class ArmWriter:
         self._future: asyncio.Future[None] | None = None
         self._log = get_logger("teleop.arm").bind(arm=name)
         self.connected = False
+        self._stop_sent: ArmAction | None = None
+        self._servoing = False
+        self._safety_stopped = False
 
     # -- called from the event loop ------------------------------------------------------
 
@@ -107,6 +110,10 @@ class ArmWriter:
         with self._lock:
             changed = action != self._action
             self._action = action
+            if action in ("servo_stop", "protective_stop"):
+                # A stopped arm comes to rest somewhere near its last target; after a resume
+                # it must wait for a target engaged from where it actually is.
+                self._target = None
         if changed:
             self._wake.set()
 
@@ -205,16 +212,22 @@ class ArmWriter:
         except ArmError as exc:
             self._log.error("recovery failed", error=str(exc))
         else:
+            self._safety_stopped = False
+            self._stop_sent = None
+            self._servoing = False
             self._log.info("controller recovered")
 
     def _servo_loop(self) -> None:
         period_ns = int(self.period_s * 1e9)
-        dt = self.period_s
         sent_seq = -1
-        servoing = False
-        stop_sent: ArmAction | None = None
-        deadline = time.monotonic_ns()
         cycle = 0
+        deadline = time.monotonic_ns()
+        # What the controller was last told: a stop is sent once per entry into its action.
+        self._stop_sent = None
+        self._servoing = False
+        # Set when the controller refused a command because it is in a safety stop: nothing
+        # is sent (not even watchdog kicks, the program is stopped) until a recovery.
+        self._safety_stopped = False
         while not self._stopping.is_set():
             with self._lock:
                 action = self._action
@@ -223,53 +236,37 @@ class ArmWriter:
             if self._recover.is_set():
                 self._recover.clear()
                 self._run_recover()
-                stop_sent = None
-                servoing = False
                 deadline = time.monotonic_ns()
             now = time.monotonic_ns()
             scheduled = now >= deadline
             if scheduled:
                 self.stats.lateness_ns.append(now - deadline)
-            commanded = False
-            if action in ("stream", "hold"):
-                stop_sent = None
-                if target is not None:
-                    try:
-                        self.driver.servo(target.pose, dt)
-                    except ProtectiveStopError as exc:
-                        self.stats.servo_failures += 1
-                        self._log.warning("servo refused: protective stop", error=str(exc))
-                        with self._lock:
-                            self._target = None
-                    else:
-                        commanded = servoing = True
-                        self.stats.servo_calls += 1
-                        if seq != sent_seq:
-                            sent_seq = seq
-                            self.stats.setpoints += 1
-                            self._post(
-                                self._on_setpoint,
-                                SetpointSent(
-                                    arm=self.name,
-                                    pose=target.pose,
-                                    frame_id=target.frame_id,
-                                    frame_received_ns=target.frame_received_ns,
-                                    sent_ns=time.monotonic_ns(),
-                                ),
-                            )
-            elif action == "servo_stop" and stop_sent != action:
-                if servoing:
-                    self.driver.servo_stop()
-                    servoing = False
-                stop_sent = action
-                commanded = True
-            elif action == "protective_stop" and stop_sent != action:
-                self.driver.trigger_protective_stop()
-                servoing = False
-                stop_sent = action
-                commanded = True
-            if not commanded:
-                self.driver.kick_watchdog()
+            if not self._safety_stopped:
+                try:
+                    sent = self._command(action, target)
+                except ProtectiveStopError as exc:
+                    self._safety_stopped = True
+                    self._servoing = False
+                    self.stats.servo_failures += 1
+                    self._log.warning(
+                        "controller in a safety stop: commands paused", error=str(exc)
+                    )
+                    with self._lock:
+                        self._target = None
+                    sent = False
+                if sent and target is not None and seq != sent_seq:
+                    sent_seq = seq
+                    self.stats.setpoints += 1
+                    self._post(
+                        self._on_setpoint,
+                        SetpointSent(
+                            arm=self.name,
+                            pose=target.pose,
+                            frame_id=target.frame_id,
+                            frame_received_ns=target.frame_received_ns,
+                            sent_ns=time.monotonic_ns(),
+                        ),
+                    )
             cycle += 1
             self.stats.cycles = cycle
             if cycle % self._telemetry_every == 0:
@@ -283,3 +280,27 @@ class ArmWriter:
                 pending = self._target_seq != seq or self._action != action
             if not pending:
                 self._wake.wait(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
+
+    def _command(self, action: ArmAction, target: Target | None) -> bool:
+        """This cycle's call to the driver; True when a servo set-point went out."""
+        if action in ("stream", "hold"):
+            self._stop_sent = None
+            if target is None:
+                self.driver.kick_watchdog()
+                return False
+            self.driver.servo(target.pose, self.period_s)
+            self._servoing = True
+            self.stats.servo_calls += 1
+            return True
+        if self._stop_sent != action:
+            self._stop_sent = action
+            if action == "servo_stop":
+                if self._servoing:
+                    self.driver.servo_stop()
+            else:
+                self.driver.trigger_protective_stop()
+                self._safety_stopped = True  # the controller stops its program
+            self._servoing = False
+            return False
+        self.driver.kick_watchdog()
+        return False
