@@ -215,6 +215,8 @@ class ArmWriter:
             self._safety_stopped = False
             self._stop_sent = None
             self._servoing = False
+            with self._lock:
+                self._target = None  # nothing set during the stop may be acted on
             self._log.info("controller recovered")
 
     def _servo_loop(self) -> None:

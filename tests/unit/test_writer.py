@@ -194,3 +194,49 @@ def test_stop_decelerates_a_streaming_arm_and_disconnects() -> None:
 
     asyncio.run(_with_writer(arm, scenario))
     assert arm.calls[-2:] == ["servo_stop", "disconnect"]
+
+
+def test_halt_forgets_the_target_so_resume_waits_for_a_new_one() -> None:
+    """After servo_stop the old target is dropped: streaming again sends nothing until a new one."""
+    arm = RecordingArm()
+
+    async def scenario(writer: ArmWriter) -> None:
+        await _wait(lambda: writer.connected)
+        writer.set_action("stream")
+        writer.set_target(_target(1, 0.01))
+        await asyncio.sleep(0.03)
+        writer.set_action("servo_stop")
+        await asyncio.sleep(0.02)
+        writer.set_action("stream")
+        before = arm.calls.count("servo")
+        await asyncio.sleep(0.03)
+        assert arm.calls.count("servo") == before, "the pre-halt target was streamed again"
+        writer.set_target(_target(2, 0.0))
+        await asyncio.sleep(0.02)
+
+    sent, _ = asyncio.run(_with_writer(arm, scenario))
+    assert [s.frame_id for s in sent] == [1, 2]
+
+
+def test_controller_safety_stop_pauses_commands_until_recovered() -> None:
+    """A refused servo (protective stop) stops all commands; recovery lets streaming resume."""
+    arm = RecordingArm()
+
+    async def scenario(writer: ArmWriter) -> None:
+        await _wait(lambda: writer.connected)
+        writer.set_action("stream")
+        writer.set_target(_target(1, 0.01))
+        await asyncio.sleep(0.02)
+        arm.trigger_protective_stop()  # raised inside the controller
+        await asyncio.sleep(0.03)
+        calls = len(arm.calls)
+        writer.set_target(_target(2, 0.0))
+        await asyncio.sleep(0.03)
+        assert len(arm.calls) == calls, "commands were sent during the safety stop"
+        writer.request_recover()
+        await asyncio.sleep(0.02)
+        writer.set_target(_target(3, 0.0))
+        await asyncio.sleep(0.02)
+
+    sent, _ = asyncio.run(_with_writer(arm, scenario))
+    assert [s.frame_id for s in sent] == [1, 3]
