@@ -231,14 +231,14 @@ class ArmWriter:
         # is sent (not even watchdog kicks, the program is stopped) until a recovery.
         self._safety_stopped = False
         while not self._stopping.is_set():
-            with self._lock:
-                action = self._action
-                target = self._target
-                seq = self._target_seq
             if self._recover.is_set():
                 self._recover.clear()
                 self._run_recover()
                 deadline = time.monotonic_ns()
+            with self._lock:
+                action = self._action
+                target = self._target
+                seq = self._target_seq
             now = time.monotonic_ns()
             scheduled = now >= deadline
             if scheduled:
