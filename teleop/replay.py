@@ -739,7 +739,9 @@ def replay(
             if src.recorded_settings.strip() != settings_to_toml(settings).strip():
                 summary.notes.append(
                     "the session was recorded with other settings than the replay's "
-                    f"({settings_source}); give --config to replay with the same ones"
+                    f"({settings_source}); they are in its /settings channel (mcap cat "
+                    "--json SESSION.mcap --topics /settings): save them and pass --config to "
+                    "replay with the same ones"
                 )
     finally:
         bar.done()
