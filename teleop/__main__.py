@@ -1,5 +1,5 @@
 """`python -m teleop` is the same as the `teleop` console script."""
 
-from teleop.cli import main
+from teleop.cli import console_main
 
-raise SystemExit(main())
+console_main()

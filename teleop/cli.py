@@ -172,6 +172,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# Commands after which the process ends at once (see `console_main`).
+_FAST_EXIT_COMMANDS = frozenset({"run", "demo", "calibrate"})
+
+
+def console_main() -> None:
+    """The console-script entry point: `main`, then a prompt exit after run/demo/calibrate.
+
+    ur_rtde's destructors hold the GIL for about a second per interface, and they run at
+    interpreter exit; by then every link is closed, the arms are stopped and the recording is
+    flushed, so the process flushes its streams and leaves without running them.
+    """
+    argv = sys.argv[1:]
+    code = main(argv)
+    if argv and argv[0] in _FAST_EXIT_COMMANDS:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    raise SystemExit(code)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()

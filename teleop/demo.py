@@ -94,6 +94,7 @@ def run_demo(
     _progress(f"starting simulators (work dir {workdir})")
     try:
         with ExitStack() as stack:
+            sims: list[SimProcess] = []
             tracking = stack.enter_context(
                 SimProcess(
                     [
@@ -113,10 +114,11 @@ def run_demo(
                     name="tracking",
                 )
             )
+            sims.append(tracking)
             for arm in ARM_NAMES:
                 arm_settings = getattr(settings.arms, arm)
                 if arm_settings.backend == "ur_rtde":
-                    stack.enter_context(
+                    sim = stack.enter_context(
                         SimProcess(
                             [
                                 "ur",
@@ -129,6 +131,7 @@ def run_demo(
                             name=f"ur-{arm}",
                         )
                     )
+                    sims.append(sim)
             _progress(
                 f"simulators ready: tracking {tracking.ready.get('url', '')}, "
                 f"UR controllers on {settings.arms.left.host} and {settings.arms.right.host}"
@@ -137,6 +140,8 @@ def run_demo(
             with _make_runner(settings) as runner:
                 service = Service(settings)
                 completed = runner.run(_drive(service, duration_s))
+            for sim in sims:  # all at once; the ExitStack then waits for each
+                sim.signal_stop()
         _progress("simulators stopped")
     finally:
         log_file.close()
@@ -206,7 +211,9 @@ def _print_analysis(path: Path) -> None:
             print(f"    {arm:<5}  n/a (too little data)")
             continue
         err, lag = result
-        print(f"    {arm:<5}  mean {err.mean():.2f}  p95 {np.percentile(err, 95):.2f}  "
-              f"max {err.max():.2f} mm  at lag {lag * 1e3:.0f} ms  (n={err.size})")
+        print(
+            f"    {arm:<5}  mean {err.mean():.2f}  p95 {np.percentile(err, 95):.2f}  "
+            f"max {err.max():.2f} mm  at lag {lag * 1e3:.0f} ms  (n={err.size})"
+        )
     print()
     print(format_report(report))

@@ -88,7 +88,10 @@ class IKReachability:
             if d2 <= self._reuse_m2 and r2 <= self._reuse_rad2:
                 return True
         q = kinematics.inverse(
-            pose, self._seed, position_tolerance=1e-4, orientation_tolerance=1e-3,
+            pose,
+            self._seed,
+            position_tolerance=1e-4,
+            orientation_tolerance=1e-3,
             max_iterations=20,
         )
         if q is None:  # maybe the warm start went astray: one try from home

@@ -490,6 +490,7 @@ class Service:
 
     def _apply(self, transitions: list[Transition]) -> None:
         """Push the watchdog's decision to the writers and log each change with its cause."""
+        decided_ns = time.monotonic_ns()  # before the writers act on it
         for arm, writer in self.writers.items():
             action = self.engine.action(arm)
             if writer.action != action:
@@ -507,7 +508,7 @@ class Service:
                 self.recorder.record(
                     "/safety",
                     {
-                        "at_ns": time.monotonic_ns(),
+                        "at_ns": decided_ns,
                         "arm": t.arm,
                         "from": t.from_state.value,
                         "to": t.to_state.value,

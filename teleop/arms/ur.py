@@ -386,6 +386,9 @@ class URDriver:
             if time.monotonic() > deadline:
                 raise ProtectiveStopError(self.name, "the protective stop did not release in 1 s")
             time.sleep(0.005)
+        # The last servoL may still sit in the command register and would run again when the
+        # script restarts: overwrite it with the no-op (kick, command 0) first.
+        _quietly(control.kickWatchdog)
         if not self._call("reuploadScript", control.reuploadScript):
             self._raise_refused("reuploadScript")
         # reuploadScript returns once the script is sent; commands are refused until the

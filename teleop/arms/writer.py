@@ -197,8 +197,8 @@ class ArmWriter:
 
     def _final_stop(self) -> None:
         """On shutdown: decelerate an arm that was still being streamed to."""
-        if self._action not in ("stream", "hold"):
-            return  # already servo-stopped or protectively stopped
+        if not self._servoing or self._safety_stopped:
+            return  # not moving under servo control: nothing to decelerate
         try:
             self.driver.servo_stop()
         except ArmError as exc:

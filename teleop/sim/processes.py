@@ -91,6 +91,11 @@ class SimProcess:
             self.proc.kill()
             self.proc.wait(5)
 
+    def signal_stop(self) -> None:
+        """Send SIGTERM without waiting (stop several children at once, then `stop` each)."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+
     def stop(self, timeout_s: float = 5.0) -> int | None:
         """SIGTERM, wait, then SIGKILL; returns the exit code."""
         if self.proc is None:
