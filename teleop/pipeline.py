@@ -63,16 +63,17 @@ class IKReachability:
     Consecutive targets are close (motion limits), so seeding with the previous solution
     converges in one or two iterations and stays on the same branch as the arm. A target within
     ``reuse_m`` / ``reuse_rad`` of the last verified one is accepted without solving again:
-    the workspace sphere keeps a margin of several centimetres inside the arm's reach, so
-    reachability cannot change within that distance.
+    the workspace sphere keeps 5 cm inside the arm's reach and the box keeps the wrist off the
+    base axis, so reachability does not change within that distance (at the 0.25 m/s limit
+    the solver then runs about every seventh frame).
     """
 
     def __init__(
         self,
         seed: kinematics.Joints = kinematics.HOME_Q,
         *,
-        reuse_m: float = 0.005,
-        reuse_rad: float = 0.05,
+        reuse_m: float = 0.015,
+        reuse_rad: float = 0.1,
     ) -> None:
         self._home = seed
         self._seed = seed
