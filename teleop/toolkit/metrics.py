@@ -34,6 +34,7 @@ __all__ = [
     "speed_at",
     "student_t_cdf",
     "student_t_quantile",
+    "trajectory_lag",
     "xcorr_lag",
 ]
 
@@ -507,6 +508,106 @@ def xcorr_lag(
         den = y0 - 2.0 * y1 + y2
         if den < 0:
             shift = 0.5 * (y0 - y2) / den
+    return float((lags[j] + shift) * dt_s), float(corr[j])
+
+
+def _moving_mean(x: FloatArray, half: int) -> FloatArray:
+    """Centred moving mean of the rows of ``x`` over ``2 half + 1`` samples (fewer at the
+    ends: the mean of the samples available)."""
+    n = x.shape[0]
+    c = np.vstack([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    lo = np.clip(np.arange(n) - half, 0, n)
+    hi = np.clip(np.arange(n) + half + 1, 0, n)
+    out: FloatArray = (c[hi] - c[lo]) / (hi - lo)[:, None]
+    return out
+
+
+def trajectory_lag(
+    t_a: ArrayLike,
+    pos_a: ArrayLike,
+    t_b: ArrayLike,
+    pos_b: ArrayLike,
+    *,
+    dt_s: float = 0.002,
+    max_lag_s: float = 0.25,
+    detrend_s: float | None = None,
+) -> tuple[float | None, float | None]:
+    """The lag (s) that best aligns trajectory ``b`` onto ``a`` up to a rotation or
+    reflection between their frames, and the alignment coefficient at that lag.
+
+    Both ``(N, 3)`` position series are linearly resampled on a common grid of step ``dt_s``
+    over the span where both exist (rows with NaN left out) and their means removed (with
+    ``detrend_s``, a centred moving mean over that window instead: a zero-phase high-pass
+    against slow drifts, which however distorts motions slower than the window near the
+    ends of the span). For every lag ``k·dt_s``
+    within ±``max_lag_s`` the 3 × 3 cross-covariance ``C(k) = Σ a[i] b[i + k]ᵀ`` over the
+    overlap is formed; its nuclear norm (the sum of its singular values) is the covariance
+    that remains after the best orthogonal alignment of ``b`` onto ``a`` (orthogonal
+    Procrustes), so mirrored arms and arms whose bases are rotated against each other align
+    alike. Normalised by ``sqrt(Σ|a|² Σ|b|²)`` it is 1 for a rotated or mirrored delayed copy.
+    The peak is refined by a parabola through the best lag and its neighbours; positive
+    means ``b`` lags ``a``. ``(None, None)`` when there is too little overlap or no motion.
+
+    Positions rather than speeds: a speed is a derivative, which amplifies the tracking
+    jitter that each arm follows independently, and its norm has cusps at reversals that the
+    jitter fills; on recorded sessions (the simulator's `sweep` with 15 ms injected on one
+    arm) a speed cross-correlation read 17.7-21.1 ms where this reads 14.8-15.2 ms. The
+    precision is still bounded by the tracking jitter each hand has on its own (slow wobble
+    of ~2 mm with a 0.4 s time constant): a slow, small motion (20 mm at 0.5 Hz) can appear
+    10-30 ms early or late on that axis; large motions pin the lag to a millisecond.
+    """
+    ta = np.asarray(t_a, dtype=np.float64).ravel()
+    tb = np.asarray(t_b, dtype=np.float64).ravel()
+    a = np.asarray(pos_a, dtype=np.float64).reshape(ta.size, -1)
+    b = np.asarray(pos_b, dtype=np.float64).reshape(tb.size, -1)
+    fa, fb = np.isfinite(a).all(axis=1), np.isfinite(b).all(axis=1)
+    ta, a, tb, b = ta[fa], a[fa], tb[fb], b[fb]
+    if ta.size < 4 or tb.size < 4:
+        return None, None
+    start, stop = max(ta[0], tb[0]), min(ta[-1], tb[-1])
+    max_k = int(round(max_lag_s / dt_s))
+    n = int(math.floor((stop - start) / dt_s)) + 1
+    if n < 4 * max_k + 4:
+        return None, None
+    grid = start + dt_s * np.arange(n)
+    ga = np.stack([np.interp(grid, ta, a[:, k]) for k in range(a.shape[1])], axis=1)
+    gb = np.stack([np.interp(grid, tb, b[:, k]) for k in range(b.shape[1])], axis=1)
+    if detrend_s is None:
+        ga -= ga.mean(axis=0)
+        gb -= gb.mean(axis=0)
+    else:
+        half = max(1, int(round(detrend_s / dt_s / 2)))
+        ga -= _moving_mean(ga, half)
+        gb -= _moving_mean(gb, half)
+    # Cross-covariances of every axis pair at every lag, by FFT: cov[l][i, j] = Σ a_i[t] b_j[t+k].
+    size = 1 << int(math.ceil(math.log2(2 * n)))
+    fa_ = np.fft.rfft(ga, size, axis=0)
+    fb_ = np.fft.rfft(gb, size, axis=0)
+    lags = np.arange(-max_k, max_k + 1)
+    cov = np.empty((lags.size, ga.shape[1], gb.shape[1]))
+    for i in range(ga.shape[1]):
+        for j in range(gb.shape[1]):
+            full = np.fft.irfft(np.conj(fa_[:, i]) * fb_[:, j], size)
+            cov[:, i, j] = full[lags % size]
+    # Energies of the overlapping parts at each lag.
+    ea = np.concatenate(([0.0], np.cumsum(np.sum(ga * ga, axis=1))))
+    eb = np.concatenate(([0.0], np.cumsum(np.sum(gb * gb, axis=1))))
+    pos = lags >= 0
+    energy_a = np.where(pos, ea[n - np.abs(lags)] - ea[0], ea[n] - ea[np.abs(lags)])
+    energy_b = np.where(pos, eb[n] - eb[np.abs(lags)], eb[n - np.abs(lags)] - eb[0])
+    den = np.sqrt(energy_a * energy_b)
+    nuclear = np.linalg.svd(cov, compute_uv=False).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = np.where(den > 0, nuclear / den, np.nan)
+    if not np.any(np.isfinite(corr)):
+        return None, None
+    j = int(np.nanargmax(corr))
+    shift = 0.0
+    if 0 < j < corr.size - 1 and np.all(np.isfinite(corr[j - 1 : j + 2])):
+        y0, y1, y2 = corr[j - 1], corr[j], corr[j + 1]
+        d2 = y0 - 2.0 * y1 + y2
+        if d2 < 0:
+            shift = 0.5 * (y0 - y2) / d2
     return float((lags[j] + shift) * dt_s), float(corr[j])
 
 

@@ -126,7 +126,7 @@ class SynchronyReport:
     common_frames: int
     skew_ms: Stats  # |sent_right − sent_left| for frames with set-points on both arms
     signed_skew_mean_ms: float | None  # mean of sent_right − sent_left
-    lag_ms: float | None  # + when the right arm lags (TCP speed cross-correlation)
+    lag_ms: float | None  # + when the right arm lags (TCP trajectory alignment)
     lag_corr: float | None
     lag_meaningful: bool
 
@@ -412,7 +412,16 @@ def _synchrony(
     corr: float | None = None
     detail: dict[str, Any] = {"skew_ms": diff_ms}
     if len(left.telemetry) >= 4 and len(right.telemetry) >= 4:
-        profiles = []
+        lag_s, corr = m.trajectory_lag(
+            clock.s(left.telemetry.read_ns),
+            left.telemetry.tcp_pose[:, :3] * 1e3,
+            clock.s(right.telemetry.read_ns),
+            right.telemetry.tcp_pose[:, :3] * 1e3,
+            dt_s=cfg.xcorr_dt_s,
+            max_lag_s=cfg.xcorr_max_lag_s,
+        )
+        lag = None if lag_s is None else lag_s * 1e3
+        profiles = []  # speed profiles, for the synchrony plot
         for data in (left, right):
             g, v = m.speed_on_grid(
                 clock.s(data.telemetry.read_ns),
@@ -423,12 +432,14 @@ def _synchrony(
             )
             profiles.append((g, v))
         (gl, vl), (gr, vr) = profiles
-        lag_s, corr = m.xcorr_lag(
-            gl, vl, gr, vr, dt_s=cfg.xcorr_dt_s, max_lag_s=cfg.xcorr_max_lag_s
-        )
-        lag = None if lag_s is None else lag_s * 1e3
         detail.update(speed_left=(gl, vl), speed_right=(gr, vr))
-    meaningful = corr is not None and corr >= cfg.xcorr_min_corr
+    # A peak at the edge of the search range is no alignment at all.
+    meaningful = (
+        corr is not None
+        and corr >= cfg.xcorr_min_corr
+        and lag is not None
+        and abs(lag) < cfg.xcorr_max_lag_s * 1e3 - cfg.xcorr_dt_s * 1e3
+    )
     return (
         SynchronyReport(
             common_frames=int(diff_ms.size),
@@ -479,8 +490,9 @@ def analyze(session: Session, config: AnalysisConfig | None = None) -> Report:
     notes = list(session.notes)
     if sync.lag_ms is not None and not sync.lag_meaningful:
         notes.append(
-            f"inter-arm lag: peak correlation {sync.lag_corr:.2f} < {cfg.xcorr_min_corr}: "
-            "the arms' motions are not alike enough for the lag to mean much"
+            f"inter-arm lag: alignment {sync.lag_corr:.2f} (needs >= {cfg.xcorr_min_corr}, "
+            f"peak inside ±{cfg.xcorr_max_lag_s * 1e3:g} ms): the arms' motions are not "
+            "alike enough for the lag to mean much"
         )
     safety: dict[str, int] = {}
     for ev in session.safety:
@@ -646,7 +658,7 @@ def format_report(report: Report) -> str:
     )
     lag_note = "" if s.lag_meaningful else "  (low correlation: not meaningful)"
     out.append(
-        f"inter-arm lag (TCP speed cross-correlation, + = right lags): {_num(s.lag_ms)} ms, "
+        f"inter-arm lag (TCP trajectory alignment, + = right lags): {_num(s.lag_ms)} ms, "
         f"peak r = {_num(s.lag_corr)}{lag_note}"
     )
     f = report.frames

@@ -118,7 +118,10 @@ def test_one_arm_delay_is_measured_as_inter_arm_lag(tmp_path: Path) -> None:
         tmp_path,
         name="lag",
         duration_s=8.0,
-        motion="sinusoid",  # mirrored in x: both TCP speed profiles are alike
+        # Both hands sweep ±50 mm together, so both arms follow the same path. (In `sinusoid`
+        # the 20 mm, 0.5 Hz axis moves so little against each hand's own slow tracking
+        # wobble that it can look 10-30 ms early or late on one arm.)
+        motion="sweep",
         sim_args={"right": ["--latency-ms", "15"]},
     )
     sync = run.report.synchrony
