@@ -82,7 +82,7 @@ class MappingSettings(_Model):
     moving_average_window: Annotated[int, Field(ge=1, le=50)] = 5
     one_euro: OneEuroSettings = OneEuroSettings()
     max_linear_speed: Annotated[float, Field(gt=0, le=1.0, allow_inf_nan=False)] = 0.25
-    max_linear_accel: Annotated[float, Field(gt=0, le=20.0, allow_inf_nan=False)] = 2.5
+    max_linear_accel: Annotated[float, Field(gt=0, le=20.0, allow_inf_nan=False)] = 8.0
     max_angular_speed: Annotated[float, Field(gt=0, le=3.2, allow_inf_nan=False)] = 1.0
     max_angular_accel: Annotated[float, Field(gt=0, le=40.0, allow_inf_nan=False)] = 10.0
     calibration_dir: str = "calibration"
