@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from teleop.recorder import Recorder
 from teleop.toolkit import metrics as m
+from teleop.toolkit.report import AnalysisConfig, Report, analyze
+from teleop.toolkit.session import load_session
 
 # ---------------------------------------------------------------------------- synthetic motion
 
@@ -222,3 +226,256 @@ def test_grab_transitions_use_hysteresis() -> None:
         (11.0, "open"),
     ]
     assert m.grab_transitions([0, 1], [0.9, 0.1]) == [(1.0, "open")]
+
+
+# ---------------------------------------------------------------------------- confirmed onsets
+
+
+def bump(g: np.ndarray, start: float, dur: float, peak: float) -> np.ndarray:
+    """A half-sine speed excursion of height ``peak`` over ``[start, start + dur]``."""
+    tau = (g - start) / dur
+    out: np.ndarray = np.where((tau >= 0) & (tau <= 1), peak * np.sin(np.pi * tau), 0.0)
+    return out
+
+
+def bump_crossing(start: float, dur: float, peak: float, threshold: float) -> float:
+    """When a :func:`bump` rises through ``threshold``."""
+    return start + dur * math.asin(threshold / peak) / math.pi
+
+
+def test_confirm_ignores_jitter_and_keeps_the_real_onset() -> None:
+    """An excursion peaking below confirm x threshold is no onset; a real motion still is."""
+    g = np.arange(0.0, 3.0, 0.001)
+    v = bump(g, 0.4, 0.05, 80.0) + bump(g, 1.5, 0.4, 300.0)  # jitter (80 < 100), then a reach
+    plain = m.motion_onsets(g, v, threshold=50.0, rest_s=0.2)
+    confirmed = m.motion_onsets(g, v, threshold=50.0, rest_s=0.2, confirm=2.0)
+    assert plain.size == 2  # without confirmation the jitter counts as a motion
+    assert confirmed.size == 1
+    assert confirmed[0] == pytest.approx(bump_crossing(1.5, 0.4, 300.0, 50.0), abs=1e-3)
+
+
+def test_sub_confirm_jitter_does_not_end_a_rest() -> None:
+    """Jitter just before a motion does not cut its rest short, but a real motion still does."""
+    g = np.arange(0.0, 3.0, 0.001)
+    jitter_then_reach = bump(g, 0.90, 0.04, 90.0) + bump(g, 1.0, 0.4, 300.0)
+    on = m.motion_onsets(g, jitter_then_reach, threshold=50.0, rest_s=0.2, confirm=2.0)
+    assert on.size == 1 and on[0] == pytest.approx(bump_crossing(1.0, 0.4, 300.0, 50.0), abs=1e-3)
+    plain = m.motion_onsets(g, jitter_then_reach, threshold=50.0, rest_s=0.2)
+    assert plain.size == 1 and plain[0] < 0.95  # plain: the jitter is the onset, the reach is not
+    # Two real reaches 0.1 s apart with jitter between them: the second has had no rest.
+    two = bump(g, 0.5, 0.3, 300.0) + bump(g, 0.85, 0.03, 80.0) + bump(g, 0.9, 0.3, 300.0)
+    on2 = m.motion_onsets(g, two, threshold=50.0, rest_s=0.2, confirm=2.0)
+    assert on2.size == 1 and on2[0] == pytest.approx(bump_crossing(0.5, 0.3, 300.0, 50.0), abs=1e-3)
+    # A sampling gap still ends a rest.
+    gap = bump(g, 1.0, 0.4, 300.0)
+    gap[(g > 0.85) & (g < 0.9)] = np.nan
+    assert m.motion_onsets(g, gap, threshold=50.0, rest_s=0.2, confirm=2.0).size == 0
+    with pytest.raises(ValueError, match="confirm"):
+        m.motion_onsets(g, gap, threshold=50.0, rest_s=0.2, confirm=0.5)
+
+
+# ---------------------------------------------------------------------------- trajectory lag
+
+
+def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """The rotation matrix of ``angle`` rad about ``axis`` (Rodrigues)."""
+    k = axis / np.linalg.norm(axis)
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    out: np.ndarray = np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * kx @ kx
+    return out
+
+
+@pytest.mark.parametrize(
+    ("delay_ms", "frame"),
+    [
+        (15.0, "mirror"),
+        (-10.0, "mirror"),
+        (15.0, "rotation"),
+        (-10.0, "rotation"),
+    ],
+)
+def test_trajectory_lag_recovers_delay_up_to_rotation_or_mirror(
+    delay_ms: float, frame: str
+) -> None:
+    """A delayed, mirrored or rotated, offset, noisy copy of a path gives its delay ± 1 ms."""
+    rng = np.random.default_rng(23)
+    moves = jab_moves(rng, 10)
+    span = moves[-1][0] + 1.0
+    tl = sample_times(rng, 125.0, span, 0.0003)
+    tr = sample_times(rng, 125.0, span, 0.0003) + 0.0031
+    if frame == "mirror":
+        q = np.diag([1.0, -1.0, 1.0])
+    else:
+        q = rotation(np.array([0.3, -0.5, 0.8]), 2.1)
+    left = min_jerk(tl, moves) + rng.normal(0.0, 0.2, size=(tl.size, 3))
+    right = min_jerk(tr - delay_ms / 1e3, moves) @ q.T + np.array([300.0, -400.0, 150.0])
+    right += rng.normal(0.0, 0.2, size=right.shape)
+    lag, corr = m.trajectory_lag(tl, left, tr, right, dt_s=0.002, max_lag_s=0.25)
+    assert lag is not None and corr is not None
+    assert lag * 1e3 == pytest.approx(delay_ms, abs=1.0)
+    assert corr > 0.99
+
+
+def test_trajectory_lag_beyond_the_range_peaks_at_its_edge() -> None:
+    """A delay longer than the search range puts the peak at the range's edge."""
+    rng = np.random.default_rng(29)
+    moves = jab_moves(rng, 10)
+    t = np.arange(0.0, moves[-1][0] + 1.0, 0.008)
+    lag, corr = m.trajectory_lag(
+        t, min_jerk(t, moves), t, min_jerk(t - 0.4, moves), dt_s=0.002, max_lag_s=0.25
+    )
+    assert lag is not None and corr is not None
+    assert abs(lag) >= 0.25 - 0.002
+    assert m.trajectory_lag(t[:20], min_jerk(t[:20], moves), t[:20], min_jerk(t[:20], moves)) == (
+        None,
+        None,
+    )
+
+
+# ---------------------------------------------------------------------------- small sessions
+
+T0_NS = 7_000_000_000_000
+
+
+def ns(t: float) -> int:
+    """Monotonic ns of session time ``t`` s."""
+    return T0_NS + int(round(t * 1e9))
+
+
+def record_session(
+    path: Path,
+    *,
+    span_s: float,
+    grab: list[tuple[float, float]] | None = None,
+    tcp: dict[str, np.ndarray] | None = None,
+    gripper: list[tuple[float, str]] | None = None,
+) -> Report:
+    """Record /hands at 90 Hz (still palms, grab closed inside the ``grab`` intervals), optional
+    /<arm>/telemetry (``tcp[arm]``: mm positions at 125 Hz from t = 0) and left /gripper
+    commands ``(sent_s, command)``, then analyze the file."""
+    rec = Recorder(path)
+    rec.start()
+    for k, tk in enumerate(np.arange(0.0, span_s, 1 / 90).tolist()):
+        g = 0.95 if any(a <= tk < b for a, b in grab or []) else 0.05
+        hands = [
+            {
+                "id": i,
+                "type": arm,
+                "palm_position": [x, 220.0, 10.0],
+                "palm_normal": [0.0, -1.0, 0.0],
+                "direction": [0.0, 0.0, -1.0],
+                "grab_strength": g,
+                "pinch_strength": 0.0,
+                "confidence": 1.0,
+            }
+            for i, arm, x in ((1, "left", -150.0), (2, "right", 150.0))
+        ]
+        payload = {"frame_id": k, "timestamp_us": int(tk * 1e6), "received_ns": ns(tk)}
+        rec.record("/hands", {**payload, "hands": hands}, ns(tk))
+    for arm, pos in (tcp or {}).items():
+        for i, p in enumerate(pos.tolist()):
+            rd = ns(i / 125.0)
+            telemetry = {
+                "read_ns": rd,
+                "controller_time_s": i / 125.0,
+                "tcp_pose": [*(np.asarray(p) / 1e3).tolist(), 0.0, math.pi, 0.0],
+                "joints": [0.0, -1.57, 1.57, -1.57, -1.57, 0.0],
+                "robot_mode": 7,
+                "safety_mode": 1,
+                "runtime_state": 2,
+            }
+            rec.record(f"/{arm}/telemetry", telemetry, rd)
+    for sent, kind in gripper or []:
+        command = {
+            "command": kind,
+            "gesture_ns": ns(sent - 0.003),
+            "sent_ns": ns(sent),
+            "done_ns": ns(sent + 0.4),
+            "object_detected": False,
+            "ok": True,
+        }
+        rec.record("/left/gripper", command, ns(sent))
+    stats = rec.close(timeout_s=10.0)
+    assert stats.error is None and stats.dropped == 0
+    return analyze(load_session(path, progress=False))
+
+
+def test_edge_of_range_lag_is_flagged_not_meaningful(tmp_path: Path) -> None:
+    """An inter-arm lag whose peak sits at the edge of the search range is reported as not
+    meaningful even though the alignment there is high."""
+    rng = np.random.default_rng(31)
+    moves = jab_moves(rng, 6)
+    span = moves[-1][0] + 1.0
+    t = np.arange(0.0, span, 1 / 125)
+    base = {"left": np.array([0.0, 350.0, 250.0]), "right": np.array([0.0, -350.0, 250.0])}
+    mirror = np.array([1.0, -1.0, 1.0])
+    tcp = {
+        "left": base["left"] + min_jerk(t, moves),
+        "right": base["right"] + min_jerk(t - 0.4, moves) * mirror,  # 400 ms: out of range
+    }
+    s = record_session(tmp_path / "edge.mcap", span_s=span, tcp=tcp).synchrony
+    cfg = AnalysisConfig()
+    assert s.lag_ms is not None and s.lag_corr is not None
+    assert abs(s.lag_ms) >= cfg.xcorr_max_lag_s * 1e3 - cfg.xcorr_dt_s * 1e3
+    assert s.lag_corr >= cfg.xcorr_min_corr  # it is the edge, not the alignment, that flags it
+    assert not s.lag_meaningful
+
+
+# ---------------------------------------------------------------------------- settling
+
+
+def test_noisy_still_signal_settles_with_the_settle_half_window() -> None:
+    """A still TCP with 0.5 mm tracking-like noise is settled over the ±100 ms settle window,
+    where the ±30 ms motion window would see 20 mm/s of apparent motion."""
+    cfg = AnalysisConfig()
+    assert cfg.settle_half_window_s == pytest.approx(0.1)
+    rng = np.random.default_rng(37)
+    t = np.arange(0.0, 3.0, 1 / 125)
+    pos = np.array([100.0, 350.0, 250.0]) + rng.normal(0.0, 0.5, size=(t.size, 3))
+
+    def windows(half: float) -> list[tuple[int, int]]:
+        v = m.speed_at(t, pos, t, half_window_s=half, max_gap_s=cfg.max_gap_s)
+        with np.errstate(invalid="ignore"):
+            ok = v < cfg.settle_speed_mm_s
+        return m.settled_windows(t, ok, min_duration_s=cfg.settle_min_s)
+
+    settled = windows(cfg.settle_half_window_s)
+    assert len(settled) == 1  # one hold, not broken up by the noise
+    a, b = settled[0]
+    assert t[b - 1] - t[a] >= 3.0 - 2 * cfg.settle_half_window_s - 0.02
+    short = windows(cfg.speed_half_window_s)
+    assert sum(t[b - 1] - t[a] for a, b in short) < 1.0  # mostly "moving" at ±30 ms
+
+
+# ---------------------------------------------------------------------------- gripper sync
+
+
+def test_synchronising_gripper_command_is_not_counted(tmp_path: Path) -> None:
+    """The first command matching the hand's initial state is a sync command: neither counted in
+    reliability nor spurious."""
+    grab = [(1.0, 2.0)]  # open, closed at 1 s, open again at 2 s
+    report = record_session(
+        tmp_path / "sync.mcap",
+        span_s=3.0,
+        grab=grab,
+        gripper=[(0.05, "open"), (1.003, "close"), (2.003, "open")],
+    )
+    g = report.arms["left"].gripper
+    assert g.sync_commands == 1
+    assert (g.commands, g.gesture_transitions, g.matched, g.spurious) == (2, 2, 2, 0)
+    assert g.reliability == pytest.approx(1.0)
+    assert g.command_latency_ms.n == 2
+
+
+def test_first_command_against_the_hand_state_is_spurious(tmp_path: Path) -> None:
+    """A first command that does not match the hand's initial state is no sync: it is spurious."""
+    report = record_session(
+        tmp_path / "nosync.mcap",
+        span_s=3.0,
+        grab=[(1.0, 2.0)],
+        gripper=[(0.05, "close"), (1.003, "close"), (2.003, "open")],
+    )
+    g = report.arms["left"].gripper
+    assert g.sync_commands == 0
+    assert (g.commands, g.gesture_transitions, g.matched, g.spurious) == (3, 2, 2, 1)
+    assert g.reliability == pytest.approx(1.5)
