@@ -8,6 +8,7 @@ False, or None when there is no goal (or no data) to judge.
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 import os
 import sys
@@ -55,7 +56,7 @@ def summarize(values: Iterable[float]) -> Summary:
 
 def row(
     name: str,
-    value: float | int | None,
+    value: float | int | str | None,
     unit: str,
     *,
     le: float | None = None,
@@ -65,17 +66,17 @@ def row(
 ) -> Row:
     """A result row. ``le``/``ge`` state the goal (value <= le / value >= ge) and judge it;
     ``goal`` overrides the goal text. A missing or NaN value is reported as None, not judged."""
-    v: float | int | None = value
+    v: float | int | str | None = value
     if isinstance(v, float):
         v = round(v, digits) if math.isfinite(v) else None
     text = goal or ""
     ok: bool | None = None
     if le is not None:
         text = goal or f"<= {le:g} {unit}"
-        ok = None if v is None else float(v) <= le
+        ok = None if v is None or isinstance(v, str) else float(v) <= le
     elif ge is not None:
         text = goal or f">= {ge:g} {unit}"
-        ok = None if v is None else float(v) >= ge
+        ok = None if v is None or isinstance(v, str) else float(v) >= ge
     return {"name": name, "value": v, "unit": unit, "goal": text, "ok": ok}
 
 
@@ -206,3 +207,30 @@ async def loop_lag_ms(duration_s: float, interval_s: float = 0.001) -> list[floa
         await asyncio.sleep(interval_s)
         out.append((time.perf_counter_ns() - t0 - target_ns) / 1e6)
     return out
+
+
+class GcMonitor:
+    """Durations of the cyclic garbage collector's passes while active, per generation, ms.
+
+    ``start()`` adds a ``gc.callbacks`` hook, ``stop()`` removes it. A pass holds the GIL:
+    while it runs neither the event loop nor the writer threads execute Python code.
+    """
+
+    def __init__(self) -> None:
+        self.pauses_ms: dict[int, list[float]] = {0: [], 1: [], 2: []}
+        self._t0 = 0
+
+    def _hook(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter_ns()
+        else:
+            self.pauses_ms.setdefault(info["generation"], []).append(
+                (time.perf_counter_ns() - self._t0) / 1e6
+            )
+
+    def start(self) -> None:
+        gc.callbacks.append(self._hook)
+
+    def stop(self) -> None:
+        if self._hook in gc.callbacks:
+            gc.callbacks.remove(self._hook)

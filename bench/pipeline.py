@@ -7,11 +7,12 @@ Every scenario starts, as child processes, the tracking-service simulator (ephem
 ur_rtde library, recording on and grippers off. The simulators are separate processes, so
 this process's CPU time is the daemon's own (including ur_rtde's and the recorder's threads).
 
-Scenarios (``quick`` / full durations of the measured window after a warm-up):
+Scenarios (durations of the measured window after a warm-up: full run, ``quick`` shorter):
 
 * ``60``, ``120``, ``1000``: sinusoid input at 60, 120 and 1000 Hz.
   - control-loop latency: frame received -> its set-point sent (``service.metrics.latency_ms``,
-    both arms pooled), p50/p99/max;
+    both arms pooled), p50/p99/max, split at the moment the service handed the target to the
+    writer (``mapped_ns`` of ``/<arm>/target``, taken right after the hand-over);
   - wire-to-wire latency: the tracking simulator's send time of a frame -> the controller
     simulator's first receipt of the set-point derived from it. Join: ``/<arm>/setpoint`` of
     the session (frame id, pose) -> controller record by exact pose (first servoL receipt with
@@ -19,31 +20,36 @@ Scenarios (``quick`` / full durations of the measured window after a warm-up):
     whose pose equals the arm's previous set-point are left out (ambiguous);
   - inter-arm skew (``service.metrics.skew_ms``): |sent_right - sent_left| for the same frame;
   - servo period jitter: `WriterStats.lateness_ns` (scheduled sends against their deadline);
-  - at 120 Hz: CPU of this process over the window (30 s, quick 10 s), then the event-loop
-    lag probe (lateness of ``asyncio.sleep(0.001)`` in the daemon's loop) with both writers
-    streaming, then again after both writers were stopped (their threads and ur_rtde's
-    receive threads gone; frames are still received, mapped and recorded);
-  - at 1000 Hz: RSS of this process after the warm-up and after 5 min (quick 20 s).
-* ``ours`` and ``paper``: the same ``jabs`` input at 60 Hz (the paper's Leap rate), with the
-  shipped settings and with the paper's pipeline (5-sample moving average; set-points at
-  10 Hz), analysed by the toolkit (`load_session` + `analyze`): response time (hand onset ->
-  simulated TCP onset) and the end-to-end lag (speed cross-correlation of TCP behind hand).
+  - at 120 Hz: CPU of this process over the window (30 s, quick 10 s), per thread group, then
+    the event-loop lag probe (lateness of ``asyncio.sleep(0.001)`` in the daemon's loop) with
+    both writers streaming, then again after both writers were stopped (their threads and
+    ur_rtde's receive threads gone; frames are still received, mapped and recorded);
+  - at 1000 Hz: RSS of this process after the warm-up and after 5 min (quick 20 s), and the
+    garbage collector's pauses over the run.
+* ``ours``/``paper`` (``jabs``) and ``ours-sweep``/``paper-sweep`` (``sweep``): the same input
+  at 60 Hz (the paper's Leap rate) with the shipped settings and with the paper's pipeline
+  (5-sample moving average; set-points at 10 Hz). The toolkit (`load_session` + `analyze`)
+  gives the response time (hand onset -> simulated TCP onset) on the jabs; the end-to-end lag
+  (`affine_lag_ms`: TCP behind hand, and mapped target behind hand) is given for both motions.
+  The jabs' lag is dominated by the 0.25 m/s speed limit (same for both pipelines); the sweep
+  stays below the limits.
 
 The paper's 10 Hz set-points: the writer sends every new target at once, so
 ``servo_rate_hz = 10`` alone would still send a new set-point for each 60 Hz frame. The
-benchmark therefore packetises: each writer's ``set_target`` is wrapped so the newest target
-is handed over only on a 10 Hz tick (both arms on the same tick), and the writer streams it
-until the next. The link itself stays at the controller rate: the simulator's servo model
-ignores servoL's ``time`` argument (the arm tracks the newest target with a first-order lag),
-so a 10 Hz packet and a 500 Hz stream repeating it move the simulated arm alike, whereas a
-10 Hz RTDE link would also cut the telemetry -- the measurement -- to 10 Hz (its 100 ms gaps
-exceed the toolkit's ``max_gap_s``), biasing the baseline's measured response.
+benchmark therefore packetises (`Packetiser`): each writer's ``set_target`` is wrapped so the
+newest target is handed over only on a 10 Hz tick (both arms on the same tick, the tick clock
+free-running against the frames: `paper_packet_hz`), and the writer streams it until the next.
+The link itself stays at the controller rate: the simulator's servo model ignores servoL's
+``time`` argument (the arm tracks the newest target with a first-order lag), so a 10 Hz
+packet and a 500 Hz stream repeating it move the simulated arm alike, whereas a 10 Hz RTDE
+link would also cut the telemetry -- the measurement -- to 10 Hz (its 100 ms gaps exceed the
+toolkit's ``max_gap_s``), biasing the baseline's measured response.
 
 Filter lag/jitter and the calibration solve are the ``filters`` and ``calibration`` modules of
 the same ``python -m bench`` run.
 
-Run: ``python -m bench.pipeline [--quick] [--only 60,120,1000,ours,paper,ours-sweep,paper-sweep]
-[--keep DIR]``.
+Run: ``python -m bench.pipeline [--quick] [--only KEY,...] [--keep DIR]`` with keys ``idle``,
+``60``, ``120``, ``1000``, ``ours``, ``paper``, ``ours-sweep``, ``paper-sweep``.
 """
 
 from __future__ import annotations
@@ -68,6 +74,7 @@ import numpy as np
 
 from bench.common import (
     CpuMeter,
+    GcMonitor,
     Row,
     ThreadCpuMeter,
     load_average,
@@ -184,6 +191,8 @@ class RunResult:
     floor_limited_ms: float = math.nan  # motion limits + servo model
     window_ns: tuple[int, int] = (0, 0)
     recorder_dropped: int = 0
+    gc_pauses_ms: dict[int, list[float]] = field(default_factory=dict)
+    chunks_per_min: float = math.nan
     load: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
@@ -218,6 +227,16 @@ class Packetiser:
             for arm, target in self._pending.items():
                 self._forward[arm](target)
             self._pending.clear()
+
+
+def paper_packet_hz(sc: Scenario) -> float:
+    """The baseline's packet rate: 10 Hz on a free-running clock that is slow by one packet
+    period over the run (0.4 % for 26 s), so the packets' phase walks once through every
+    offset against the 60 Hz frames and the scripted motion (whose steps sit on a 100 ms
+    grid). An exact 10 Hz clock would lock to one arbitrary phase per run: the measured
+    response then swung between 80 and 155 ms from run to run."""
+    span_s = sc.warmup_s + sc.window_s
+    return PAPER_PACKET_HZ / (1.0 + 1.0 / (PAPER_PACKET_HZ * span_s))
 
 
 # -- one run ----------------------------------------------------------------------------------
@@ -266,7 +285,7 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
     try:
         if sc.paper:
             packetiser = asyncio.create_task(
-                Packetiser(dict(service.writers), PAPER_PACKET_HZ).run(), name="packetiser"
+                Packetiser(dict(service.writers), paper_packet_hz(sc)).run(), name="packetiser"
             )
         deadline = time.monotonic() + 30.0
         while min(service.metrics.setpoints.values()) == 0:
@@ -286,6 +305,8 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
         cycles0 = {a: writers[a].stats.cycles for a in ARM_NAMES}
         skew0 = len(m.skew_ms)
         frames0, dropped0 = m.frames, service.intake.dropped
+        gc_monitor = GcMonitor()
+        gc_monitor.start()
         meter = CpuMeter(["self", *sim_pids])
         thread_meter = ThreadCpuMeter()
         t0 = time.monotonic()
@@ -336,6 +357,8 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
                     f"RSS {res.rss[-1][1] / 2**20:.1f} MiB"
                 )
 
+        gc_monitor.stop()
+        res.gc_pauses_ms = gc_monitor.pauses_ms
         if sc.probe_s:
             res.lag_with_ms = await loop_lag_ms(sc.probe_s)
             progress(f"  {sc.key}: stopping both writers for the no-servo-thread probe")
@@ -413,6 +436,7 @@ def run_scenario(sc: Scenario, hosts: Sequence[str], workdir: Path) -> RunResult
     sent = _tracking_sent(track_path)
     res.frames_sent = sum(1 for t in sent.values() if t0_ns <= t < t1_ns)
     extract = read_session(session_path, t0_ns, t1_ns)
+    res.chunks_per_min = _chunks_per_minute(session_path)
     for arm in ARM_NAMES:
         mapped = extract.mapped_ns[arm]
         for sp in extract.setpoints[arm]:
@@ -483,6 +507,19 @@ class SetpointRecord:
     frame_received_ns: int
     sent_ns: int
     pose: Pose6
+
+
+def _chunks_per_minute(path: Path) -> float:
+    """MCAP chunks written per minute (each keeps a chunk index in the writer's memory)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    if summary is None or len(summary.chunk_indexes) < 2:
+        return math.nan
+    chunks = summary.chunk_indexes
+    span_s = (chunks[-1].message_end_time - chunks[0].message_start_time) / 1e9
+    return len(chunks) / span_s * 60.0 if span_s > 0 else math.nan
 
 
 @dataclass
@@ -856,6 +893,22 @@ def rows_for(results: dict[str, RunResult], quick: bool) -> list[Row]:
             )
         if res.scenario.rss:
             rows += _rss_rows(res, quick)
+            rows.append(
+                row(f"recording: MCAP chunks per minute {at}", res.chunks_per_min, "/min", digits=0)
+            )
+            minutes = (res.scenario.window_s + res.scenario.hold_s) / 60.0
+            counts = "/".join(str(len(res.gc_pauses_ms.get(g, []))) for g in (0, 1, 2))
+            pauses = [v for g in (0, 1, 2) for v in res.gc_pauses_ms.get(g, [])]
+            rows.append(row(f"GC passes gen0/gen1/gen2 in {minutes:.1f} min {at}", counts, ""))
+            rows.append(
+                row(
+                    f"longest GC pause {at}",
+                    max(pauses) if pauses else math.nan,
+                    "ms",
+                    goal="(holds the GIL: loop and writers wait)",
+                    digits=2,
+                )
+            )
     idle = results.get("idle")
     if idle is not None and idle.lag_with_ms:
         rows.append(

@@ -195,3 +195,28 @@ def test_packetiser_forwards_only_the_newest_target_per_tick(pipeline: ModuleTyp
     asyncio.run(scenario())
     assert writers["left"].received == [("left", 4)]
     assert writers["right"].received == [("right", 0)]
+
+
+def test_gc_monitor_records_a_full_collection(common: ModuleType) -> None:
+    """An explicit gc.collect() shows up as one generation-2 pass while the monitor is on."""
+    import gc
+
+    monitor = common.GcMonitor()
+    monitor.start()
+    try:
+        gc.collect()
+    finally:
+        monitor.stop()
+    assert len(monitor.pauses_ms[2]) >= 1
+    assert all(v >= 0.0 for v in monitor.pauses_ms[2])
+    gc.collect()  # after stop(): not recorded
+    assert len(monitor.pauses_ms[2]) == 1
+
+
+def test_paper_packet_clock_slips_one_period_over_the_run(pipeline: ModuleType) -> None:
+    """The baseline's packet clock is slower than 10 Hz by exactly one period per run."""
+    sc = pipeline.Scenario("paper", 60.0, "jabs", 0.5, 26.0, paper=True)
+    rate = pipeline.paper_packet_hz(sc)
+    span = sc.warmup_s + sc.window_s
+    ticks_nominal = span * 10.0
+    assert ticks_nominal - span * rate == pytest.approx(1.0, rel=1e-2)
