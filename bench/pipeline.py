@@ -717,8 +717,9 @@ def servo_floor_ms(
     The ideal target is ``gain`` times the noise-free hand path (the tracking record's
     ``truth``): no filter, no latency, no packetisation; with ``limits`` (max speed m/s, max
     acceleration m/s^2) it is first passed through :func:`limit_motion`. The arm follows it with
-    the controller simulator's first-order lag ``tau_s``. Onsets are detected as the toolkit
-    does (hand > 50 mm/s after 0.2 s at rest, TCP > 50 * gain mm/s after 0.1 s at rest).
+    the controller simulator's first-order lag ``tau_s``. Onsets are detected with the toolkit's
+    `AnalysisConfig` defaults (hand > 50 mm/s after 0.2 s at rest, TCP > 50 * gain mm/s after
+    0.1 s at rest, confirmed by the toolkit's peak rule).
     """
     from teleop.toolkit import metrics
     from teleop.toolkit.report import AnalysisConfig
@@ -751,9 +752,12 @@ def servo_floor_ms(
         kw = {"dt_s": cfg.grid_dt_s, "half_window_s": cfg.speed_half_window_s}
         gh, vh = metrics.speed_on_grid(t, pos, **kw)
         gt, vt = metrics.speed_on_grid(grid, tcp, **kw)
-        on_h = metrics.motion_onsets(gh, vh, threshold=cfg.hand_onset_mm_s, rest_s=cfg.hand_rest_s)
+        confirm = getattr(cfg, "onset_confirm", 1.0)
+        on_h = metrics.motion_onsets(
+            gh, vh, threshold=cfg.hand_onset_mm_s, rest_s=cfg.hand_rest_s, confirm=confirm
+        )
         on_t = metrics.motion_onsets(
-            gt, vt, threshold=cfg.hand_onset_mm_s * gain, rest_s=cfg.tcp_rest_s
+            gt, vt, threshold=cfg.hand_onset_mm_s * gain, rest_s=cfg.tcp_rest_s, confirm=confirm
         )
         _, d = metrics.match_onsets(on_h, on_t, window_s=cfg.response_window_s)
         delays += [float(v) * 1e3 for v in d]
