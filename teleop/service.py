@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import datetime as dt
+import gc
 import os
 import signal
 import sys
@@ -263,6 +264,9 @@ class Service:
                 session=str(self.session_path) if self.session_path else None,
                 tracking=self.settings.tracking.url,
             )
+            # Everything built at start-up is long-lived: keep it out of the collector's
+            # generations so full collections stay short while the arms stream.
+            gc.freeze()
             self.started.set()
             async with asyncio.TaskGroup() as tg:
                 tasks = [
