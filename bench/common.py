@@ -11,6 +11,7 @@ import asyncio
 import gc
 import math
 import os
+import random
 import sys
 import threading
 import time
@@ -206,6 +207,41 @@ async def loop_lag_ms(duration_s: float, interval_s: float = 0.001) -> list[floa
             break
         await asyncio.sleep(interval_s)
         out.append((time.perf_counter_ns() - t0 - target_ns) / 1e6)
+    return out
+
+
+async def loop_wake_lag_ms(duration_s: float, interval_s: float = 0.002) -> list[float]:
+    """How long a callback posted from another thread waits before the running loop runs
+    it, ms: a probe thread posts one ``call_soon_threadsafe`` every ``interval_s`` (with a
+    random phase) stamped with ``perf_counter_ns``, and the callback takes the difference.
+
+    This is the delay every I/O event (a tracking frame, a writer's report) sees before the
+    loop gets to it. Unlike :func:`loop_lag_ms` it does not depend on the loop's timer
+    resolution (uvloop's timers work in whole milliseconds), so an idle loop measures tens of
+    microseconds.
+    """
+    loop = asyncio.get_running_loop()
+    out: list[float] = []
+    stop = threading.Event()
+
+    def arrived(posted_ns: int) -> None:
+        out.append((time.perf_counter_ns() - posted_ns) / 1e6)
+
+    def probe() -> None:
+        rng = random.Random(1)
+        while not stop.wait(interval_s * (0.5 + rng.random())):
+            try:
+                loop.call_soon_threadsafe(arrived, time.perf_counter_ns())
+            except RuntimeError:  # the loop closed
+                return
+
+    thread = threading.Thread(target=probe, name="bench-wake-probe", daemon=True)
+    thread.start()
+    try:
+        await asyncio.sleep(duration_s)
+    finally:
+        stop.set()
+        await asyncio.to_thread(thread.join, 1.0)
     return out
 
 

@@ -21,11 +21,16 @@ Scenarios (durations of the measured window after a warm-up: full run, ``quick``
   - inter-arm skew (``service.metrics.skew_ms``): |sent_right - sent_left| for the same frame;
   - servo period jitter: `WriterStats.lateness_ns` (scheduled sends against their deadline);
   - at 120 Hz: CPU of this process over the window (30 s, quick 10 s), per thread group, then
-    the event-loop lag probe (lateness of ``asyncio.sleep(0.001)`` in the daemon's loop) with
-    both writers streaming, then again after both writers were stopped (their threads and
-    ur_rtde's receive threads gone; frames are still received, mapped and recorded);
+    the event-loop probes with both writers streaming, then again after both writers were
+    stopped (their threads and ur_rtde's receive threads gone; frames are still received,
+    mapped and recorded). Two probes run side by side: the event-loop lag proper, how long a
+    callback posted from another thread waits before the loop runs it (what every arriving
+    frame waits; `loop_wake_lag_ms`), and the timer lateness of ``asyncio.sleep(0.001)``
+    (`loop_lag_ms`), which includes uvloop's whole-millisecond timer resolution;
   - at 1000 Hz: RSS of this process after the warm-up and after 5 min (quick 20 s), and the
     garbage collector's pauses over the run.
+* ``120-norec``: the 120 Hz run again with recording off, right after ``120``: control-loop
+  latency and CPU with and without the recorder, side by side (the recording's cost).
 * ``ours``/``paper`` (``jabs``) and ``ours-sweep``/``paper-sweep`` (``sweep``): the same input
   at 60 Hz (the paper's Leap rate) with the shipped settings and with the paper's pipeline
   (5-sample moving average; set-points at 10 Hz). The toolkit (`load_session` + `analyze`)
@@ -49,7 +54,8 @@ Filter lag/jitter and the calibration solve are the ``filters`` and ``calibratio
 the same ``python -m bench`` run.
 
 Run: ``python -m bench.pipeline [--quick] [--only KEY,...] [--keep DIR]`` with keys ``idle``,
-``60``, ``120``, ``1000``, ``ours``, ``paper``, ``ours-sweep``, ``paper-sweep``.
+``60``, ``120``, ``120-norec``, ``1000``, ``ours``, ``paper``, ``ours-sweep``,
+``paper-sweep``.
 """
 
 from __future__ import annotations
@@ -79,6 +85,7 @@ from bench.common import (
     ThreadCpuMeter,
     load_average,
     loop_lag_ms,
+    loop_wake_lag_ms,
     progress,
     ratio,
     row,
@@ -112,6 +119,7 @@ CPU_120_PERCENT = 5.0
 RESPONSE_MS = 60.0
 CONTROLLER_HZ = 500.0
 RSS_SLOPE_MB_PER_MIN = 1.0
+RECORDING_COST_P99_MS = 0.1
 THREAD_GROUPS = (
     "event loop",
     "arm writers",
@@ -136,6 +144,7 @@ class Scenario:
     rss: bool = False
     paper: bool = False
     analyze: bool = False
+    recording: bool = True
 
 
 def scenarios(quick: bool) -> list[Scenario]:
@@ -144,6 +153,7 @@ def scenarios(quick: bool) -> list[Scenario]:
         return [
             Scenario("60", 60.0, "sinusoid", 1.5, 5.0),
             Scenario("120", 120.0, "sinusoid", 1.5, 10.0, probe_s=3.0, cpu=True),
+            Scenario("120-norec", 120.0, "sinusoid", 1.5, 10.0, cpu=True, recording=False),
             Scenario("1000", 1000.0, "sinusoid", 2.0, 8.0, hold_s=12.0, rss=True),
             Scenario("ours", 60.0, "jabs", 0.5, 10.4, analyze=True),
             Scenario("paper", 60.0, "jabs", 0.5, 10.4, paper=True, analyze=True),
@@ -153,6 +163,7 @@ def scenarios(quick: bool) -> list[Scenario]:
     return [
         Scenario("60", 60.0, "sinusoid", 2.0, 20.0),
         Scenario("120", 120.0, "sinusoid", 2.0, 30.0, probe_s=10.0, cpu=True),
+        Scenario("120-norec", 120.0, "sinusoid", 2.0, 30.0, cpu=True, recording=False),
         Scenario("1000", 1000.0, "sinusoid", 3.0, 20.0, hold_s=280.0, rss=True),
         Scenario("ours", 60.0, "jabs", 0.5, 26.0, analyze=True),
         Scenario("paper", 60.0, "jabs", 0.5, 26.0, paper=True, analyze=True),
@@ -176,8 +187,10 @@ class RunResult:
     cpu_percent: float = math.nan
     thread_cpu_percent: dict[str, float] = field(default_factory=dict)
     sims_cpu_percent: list[float] = field(default_factory=list)
-    lag_with_ms: list[float] = field(default_factory=list)
+    lag_with_ms: list[float] = field(default_factory=list)  # timer lateness
     lag_without_ms: list[float] = field(default_factory=list)
+    wake_with_ms: list[float] = field(default_factory=list)  # posted-callback wait
+    wake_without_ms: list[float] = field(default_factory=list)
     rss: list[tuple[float, int]] = field(default_factory=list)  # (s since window start, bytes)
     wire_ms: list[float] = field(default_factory=list)
     to_writer_ms: list[float] = field(default_factory=list)  # frame received -> handed over
@@ -249,7 +262,7 @@ def scenario_settings(sc: Scenario, url: str, hosts: Sequence[str], workdir: Pat
     data["tracking"]["url"] = url
     for arm, host in zip(ARM_NAMES, hosts, strict=True):
         data["arms"][arm].update(host=host, backend="ur_rtde", gripper="none")
-    data["recording"] = {"enabled": True, "directory": str(workdir)}
+    data["recording"] = {"enabled": sc.recording, "directory": str(workdir)}
     data["control"] = {"socket": str(workdir / "control.sock")}
     data["mapping"]["calibration_dir"] = str(workdir / "calibration")
     if sc.paper:
@@ -360,11 +373,11 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
         gc_monitor.stop()
         res.gc_pauses_ms = gc_monitor.pauses_ms
         if sc.probe_s:
-            res.lag_with_ms = await loop_lag_ms(sc.probe_s)
+            res.lag_with_ms, res.wake_with_ms = await _probes(sc.probe_s)
             progress(f"  {sc.key}: stopping both writers for the no-servo-thread probe")
             await asyncio.gather(*(w.stop(timeout_s=5.0) for w in writers.values()))
             await asyncio.sleep(1.0)
-            res.lag_without_ms = await loop_lag_ms(sc.probe_s)
+            res.lag_without_ms, res.wake_without_ms = await _probes(sc.probe_s)
         if service.recorder is not None:
             res.recorder_dropped = service.recorder.dropped
     finally:
@@ -415,7 +428,7 @@ def run_scenario(sc: Scenario, hosts: Sequence[str], workdir: Path) -> RunResult
             with _runner(settings) as runner:
                 service = Service(
                     settings,
-                    session_path=session_path,
+                    session_path=session_path if sc.recording else None,
                     control_path=str(workdir / "control.sock"),
                     install_signal_handlers=False,
                 )
@@ -435,6 +448,8 @@ def run_scenario(sc: Scenario, hosts: Sequence[str], workdir: Path) -> RunResult
     t0_ns, t1_ns = res.window_ns
     sent = _tracking_sent(track_path)
     res.frames_sent = sum(1 for t in sent.values() if t0_ns <= t < t1_ns)
+    if not sc.recording:
+        return res  # the latency split and wire-to-wire come from the session file
     extract = read_session(session_path, t0_ns, t1_ns)
     res.chunks_per_min = _chunks_per_minute(session_path)
     for arm in ARM_NAMES:
@@ -883,14 +898,29 @@ def rows_for(results: dict[str, RunResult], quick: bool) -> list[Row]:
             rows.append(
                 row(
                     "event-loop lag p99, both servo threads running",
-                    summarize(res.lag_with_ms).p99,
+                    summarize(res.wake_with_ms).p99,
                     "ms",
                     le=LOOP_LAG_P99_MS,
+                    goal=f"<= {LOOP_LAG_P99_MS:g} ms (posted callback's wait)",
                 )
             )
             rows.append(
                 row(
                     "event-loop lag p99, servo threads stopped",
+                    summarize(res.wake_without_ms).p99,
+                    "ms",
+                )
+            )
+            rows.append(
+                row(
+                    "event-loop timer lateness p99 (sleep 1 ms), servo threads running",
+                    summarize(res.lag_with_ms).p99,
+                    "ms",
+                )
+            )
+            rows.append(
+                row(
+                    "event-loop timer lateness p99 (sleep 1 ms), servo threads stopped",
                     summarize(res.lag_without_ms).p99,
                     "ms",
                 )
@@ -913,15 +943,47 @@ def rows_for(results: dict[str, RunResult], quick: bool) -> list[Row]:
                     digits=2,
                 )
             )
+    rows += _recording_rows(results)
     idle = results.get("idle")
     if idle is not None and idle.lag_with_ms:
+        rows.append(row("event-loop lag p99, idle loop", summarize(idle.wake_with_ms).p99, "ms"))
         rows.append(
             row(
-                "event-loop lag p99, idle loop (timer floor)", summarize(idle.lag_with_ms).p99, "ms"
+                "event-loop timer lateness p99, idle loop (timer floor)",
+                summarize(idle.lag_with_ms).p99,
+                "ms",
             )
         )
     rows += _baseline_rows(results)
     return rows
+
+
+def _recording_rows(results: dict[str, RunResult]) -> list[Row]:
+    """Recording on ("120") against off ("120-norec"), same input, consecutive runs."""
+    on, off = results.get("120"), results.get("120-norec")
+    if on is None or off is None:
+        return []
+    lat_on, lat_off = summarize(on.latency_ms), summarize(off.latency_ms)
+    return [
+        row("control-loop latency p50 @120 Hz, recording off", lat_off.p50, "ms"),
+        row("control-loop latency p99 @120 Hz, recording off", lat_off.p99, "ms"),
+        row(
+            "recording's cost on latency p99 @120 Hz (on - off)",
+            lat_on.p99 - lat_off.p99,
+            "ms",
+            le=RECORDING_COST_P99_MS,
+            goal=f"<= {RECORDING_COST_P99_MS:g} ms",
+        ),
+        row("recording's cost on latency p50 @120 Hz (on - off)", lat_on.p50 - lat_off.p50, "ms"),
+        row(
+            "daemon CPU @120 Hz, recording off",
+            off.cpu_percent,
+            "%",
+            goal=f"(on: {on.cpu_percent:.1f} %)",
+            digits=2,
+        ),
+        row("recorder: messages dropped @120 Hz", on.recorder_dropped, "", le=0),
+    ]
 
 
 def _baseline_rows(results: dict[str, RunResult]) -> list[Row]:
@@ -1042,8 +1104,10 @@ def _describe(res: RunResult) -> str:
     )
 
 
-async def _idle_probe(duration_s: float) -> list[float]:
-    return await loop_lag_ms(duration_s)
+async def _probes(duration_s: float) -> tuple[list[float], list[float]]:
+    """The loop's timer lateness and its posted-callback wait, measured side by side."""
+    timer, wake = await asyncio.gather(loop_lag_ms(duration_s), loop_wake_lag_ms(duration_s))
+    return timer, wake
 
 
 def run_all(
@@ -1055,7 +1119,7 @@ def run_all(
     if only is None or "idle" in only or "120" in only:
         idle = RunResult(Scenario("idle", 0.0, "", 0.0, 0.0))
         with _runner(Settings()) as runner:
-            idle.lag_with_ms = runner.run(_idle_probe(2.0 if quick else 5.0))
+            idle.lag_with_ms, idle.wake_with_ms = runner.run(_probes(2.0 if quick else 5.0))
         results["idle"] = idle
     root = keep if keep is not None else Path(tempfile.mkdtemp(prefix="teleop-bench-"))
     root.mkdir(parents=True, exist_ok=True)

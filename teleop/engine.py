@@ -64,8 +64,18 @@ class Engine:
 
     # -- inputs ----------------------------------------------------------------------------
 
-    def on_frame(self, frame: Frame, now: float) -> EngineOutput:
-        """Process one validated frame at ``now`` (monotonic seconds)."""
+    def on_frame(
+        self,
+        frame: Frame,
+        now: float,
+        on_target: Callable[[ArmName, MappedTarget], None] | None = None,
+    ) -> EngineOutput:
+        """Process one validated frame at ``now`` (monotonic seconds).
+
+        ``on_target`` is called with each arm's target the moment it is mapped, before the
+        other arm is: the service hands it to that arm's writer at once, so the first arm's
+        set-point does not wait for the second arm's mapping (inter-arm skew, latency).
+        """
         out = EngineOutput()
         gesture = self.gestures.update(frame, now)
         if gesture is not None:
@@ -92,6 +102,8 @@ class Engine:
             if mapped is None:
                 continue
             out.targets[arm] = mapped
+            if on_target is not None:
+                on_target(arm, mapped)
             self.last_target[arm] = mapped.pose
             self._streaming[arm] = True
             out.transitions += self.watchdog.on_clamp(arm, mapped.pinned_since, now)

@@ -13,7 +13,12 @@ hands every completed chunk to the operating system immediately (the file is unb
 Python side), so after a SIGKILL the file is readable up to its last completed chunk — at most
 about half a second of data is lost. :func:`teleop.toolkit.session.load_session` reads such a
 file and flags it as truncated. A normal :meth:`Recorder.close` writes the summary section
-(schemas, channels, statistics, chunk and message indexes) and the footer.
+(schemas, channels, statistics, chunk indexes) and the footer.
+
+Memory: the MCAP writer keeps one index entry per chunk in memory until the summary is written.
+Per-chunk *message* indexes (one record per channel per chunk) are not written: readers then
+scan whole chunks, which costs them nothing for a session log that is always read in full, and
+the writer's memory stays flat (at 1 kHz input with message indexes it grew ~1.2 MiB/min).
 
 Time: every message's MCAP ``log_time`` (and ``publish_time``) is ``clock.offset_ns +
 monotonic_ns`` where the offset ``time.time_ns() - time.monotonic_ns()`` is captured once per
@@ -43,7 +48,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, Any, Final, cast
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from teleop import __version__
 from teleop.arms.base import SetpointSent, Telemetry
@@ -65,6 +70,9 @@ __all__ = [
     "setpoint_message",
     "telemetry_message",
 ]
+
+# Everything but the per-chunk message indexes (see "Memory" above).
+INDEX_TYPES: Final = IndexType.ALL & ~IndexType.MESSAGE
 
 # --------------------------------------------------------------------------------------------
 # Clock
@@ -527,7 +535,7 @@ class Recorder:
         path: Path,
         *,
         queue_size: int = 65536,
-        chunk_size: int = 256 * 1024,
+        chunk_size: int = 1024 * 1024,
         metadata: dict[str, str] | None = None,
         clock: SessionClock | None = None,
         flush_interval_s: float = 0.5,
@@ -628,9 +636,19 @@ class Recorder:
             compression = CompressionType.ZSTD
         stream = cast(IO[bytes], self._file)
         try:
-            writer = Writer(stream, chunk_size=self._chunk_size, compression=compression)
+            writer = Writer(
+                stream,
+                chunk_size=self._chunk_size,
+                compression=compression,
+                index_types=INDEX_TYPES,
+            )
         except Exception:  # zstandard missing: fall back to uncompressed chunks
-            writer = Writer(stream, chunk_size=self._chunk_size, compression=CompressionType.NONE)
+            writer = Writer(
+                stream,
+                chunk_size=self._chunk_size,
+                compression=CompressionType.NONE,
+                index_types=INDEX_TYPES,
+            )
         self._writer = writer
         now_mono = time.monotonic_ns()
         meta = {

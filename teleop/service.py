@@ -4,8 +4,9 @@ Tasks (one TaskGroup, each named; none ends except by cancellation or a fault):
 
 - ``tracking``: the WebSocket client; puts validated frames into the intake queue
   (`LatestQueue`, size 4, newest wins, drops counted). Never exits except by cancellation.
-- ``mapping``: takes frames from the queue, runs `Engine.on_frame` with ``loop.time()`` and
-  hands targets to the writers (each writer keeps only the newest target).
+- ``mapping``: takes frames from the queue, runs `Engine.on_frame` with ``time.monotonic()``
+  and hands each arm's target to its writer as soon as it is mapped (each writer keeps only the
+  newest target).
 - ``watchdog``: ticks the watchdog's timers every 5 ms on the loop clock.
 - ``metrics``: one summary log line every ``logging.metrics_interval_s``.
 
@@ -47,6 +48,7 @@ from teleop.engine import Engine, EngineOutput
 from teleop.errors import CalibrationError, TeleopError
 from teleop.frames import ARM_NAMES, ArmName, Frame
 from teleop.logs import get_logger
+from teleop.mapping import MappedTarget
 from teleop.pipeline import build_engine
 from teleop.queues import LatestQueue
 from teleop.recorder import Recorder
@@ -206,6 +208,7 @@ class Service:
         self._grip_pools: dict[ArmName, concurrent.futures.ThreadPoolExecutor] = {}
         self._pending_skew: dict[int, int] = {}
         self._occlusion_timer: asyncio.TimerHandle | None = None
+        self._occlusion_due = 0.0
         self.started = asyncio.Event()
         self.exit_code: int | None = None
 
@@ -440,9 +443,11 @@ class Service:
 
     # -- callbacks (all on the loop thread) --------------------------------------------------
 
-    def _now(self) -> float:
-        assert self._loop is not None
-        return self._loop.time()
+    @staticmethod
+    def _now() -> float:
+        # Not loop.time(): uvloop's clock is cached per loop iteration in whole milliseconds,
+        # which would put the watchdog's edges and the engine's timing up to 1 ms off.
+        return time.monotonic()
 
     def _on_frame(self, frame: Frame) -> None:
         self.intake.put_nowait(frame)
@@ -450,26 +455,43 @@ class Service:
     def _process(self, frame: Frame) -> None:
         self.metrics.frames += 1
         now = self._now()
-        out = self.engine.on_frame(frame, now)
-        self._schedule_occlusion_check(now)
-        for arm, mapped in out.targets.items():
-            self.writers[arm].set_target(Target(mapped.pose, frame.id, frame.received_ns))
+        writers = self.writers
+
+        def hand_over(arm: ArmName, mapped: MappedTarget) -> None:
+            writers[arm].set_target(Target(mapped.pose, frame.id, frame.received_ns))
+
+        out = self.engine.on_frame(frame, now, hand_over)
+        self._schedule_occlusion_check()
         self._apply(out.transitions)
         self._record_frame(frame, out)
         for arm, command in out.grips.items():
             self._grip(arm, command, frame.received_ns)
 
-    def _schedule_occlusion_check(self, now: float) -> None:
+    def _schedule_occlusion_check(self) -> None:
         """Tick the watchdog right when this frame's occlusion timeout runs out.
 
         The periodic 5 ms tick alone would freeze up to 5 ms late; a timer per frame (the
         previous one cancelled) makes FREEZE land within a fraction of a millisecond.
         """
+        self._occlusion_due = self._now() + self.settings.safety.occlusion_timeout_s + 0.0002
+        self._arm_occlusion_timer()
+
+    def _arm_occlusion_timer(self) -> None:
         assert self._loop is not None
         if self._occlusion_timer is not None:
             self._occlusion_timer.cancel()
-        deadline = now + self.settings.safety.occlusion_timeout_s + 0.0002
-        self._occlusion_timer = self._loop.call_at(deadline, self._tick_now)
+        delay = max(0.0, self._occlusion_due - self._now())
+        self._occlusion_timer = self._loop.call_later(delay, self._occlusion_check)
+
+    def _occlusion_check(self) -> None:
+        # uvloop's timers run on a whole-millisecond clock and may fire a little early
+        # against time.monotonic(): then wait for the rest instead of leaving it to the
+        # periodic tick.
+        self._occlusion_timer = None
+        if self._now() < self._occlusion_due:
+            self._arm_occlusion_timer()
+            return
+        self._tick_now()
 
     def _tick_now(self) -> None:
         self._apply(self.engine.tick(self._now()))

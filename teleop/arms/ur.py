@@ -64,6 +64,10 @@ TELEMETRY_VARIABLES = [
     "robot_status_bits",
 ]
 SERVO_STOP_DECEL = 10.0  # m/s^2, ur_rtde's default for servoStop
+# The receive interface's output rate. The writer reads telemetry at 125 Hz, so streaming it at
+# the 500 Hz control rate only burns CPU: ur_rtde's receive thread costs about 17 % of a core
+# at 500 Hz and 7 % at 125 Hz (BENCHMARKS.md).
+RECEIVE_HZ = 125.0
 
 
 def _as_pose(pose: Sequence[float], arm: str) -> list[float]:
@@ -102,8 +106,10 @@ class URDriver:
 
     Keyword arguments (stable names):
 
-    * ``frequency`` (Hz, default 500): the RTDE control/receive frequency, and the rate
-      ``init_period``/``wait_period`` pace the writer at;
+    * ``frequency`` (Hz, default 500): the RTDE control frequency, and the rate
+      ``init_period``/``wait_period`` pace the writer at; the receive interface streams at
+      ``min(frequency, receive_hz)``;
+    * ``receive_hz`` (Hz, default 125): the telemetry rate of the receive interface;
     * ``lookahead`` (s, 0.03..0.2, default 0.1) and ``gain`` (100..2000, default 300): the
       servoL smoothing parameters;
     * ``watchdog_min_hz`` (Hz, default 20): the controller stops the program when no servo or
@@ -127,9 +133,12 @@ class URDriver:
         stale_after_s: float = 0.1,
         servo_stop_decel: float = SERVO_STOP_DECEL,
         pacing: Literal["python", "ur_rtde"] = "python",
+        receive_hz: float = RECEIVE_HZ,
     ) -> None:
         if not (0.0 < frequency <= 500.0):
             raise ValueError(f"frequency must be in (0, 500] Hz, got {frequency}")
+        if not (0.0 < receive_hz <= 500.0):
+            raise ValueError(f"receive_hz must be in (0, 500] Hz, got {receive_hz}")
         if not (0.03 <= lookahead <= 0.2):
             raise ValueError(f"lookahead must be in [0.03, 0.2] s, got {lookahead}")
         if not (100.0 <= gain <= 2000.0):
@@ -141,6 +150,7 @@ class URDriver:
         self.name = name
         self.host = host
         self.frequency = frequency
+        self.receive_frequency = min(frequency, receive_hz)
         self.lookahead = lookahead
         self.gain = gain
         self.watchdog_min_hz = watchdog_min_hz
@@ -182,7 +192,7 @@ class URDriver:
         if self._receive is None:
             try:
                 self._receive = rtde_receive.RTDEReceiveInterface(
-                    self.host, self.frequency, TELEMETRY_VARIABLES
+                    self.host, self.receive_frequency, TELEMETRY_VARIABLES
                 )
             except RuntimeError as exc:
                 _quietly(self._control.disconnect)

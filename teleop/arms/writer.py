@@ -14,10 +14,15 @@ A new target is sent at once instead of waiting for the next tick, which takes u
 period (2 ms at 500 Hz) off the control-loop latency; the schedule then restarts from that send.
 Period jitter is measured as the lateness of scheduled sends against their deadline.
 
-Results go back to the loop with ``call_soon_threadsafe``: the first send of every target
-(`SetpointSent`), telemetry at ``telemetry_hz``, and link changes. After a reconnect the writer
-holds still (no target) until the service gives it a new one, so a re-armed arm never moves to a
-target computed before the link dropped.
+Results go back to the loop through an outbox (a deque, in order): the first send of every
+target (`SetpointSent`), telemetry at ``telemetry_hz``, and link changes. The loop is woken to
+deliver them (``call_soon_threadsafe`` of `ArmWriter.deliver`) at once for what the safety logic
+needs now -- a link change, telemetry whose robot, safety or runtime mode changed -- and
+otherwise at most every ``report_interval_s``. One wake-up per set-point (500-1000/s per arm)
+cost the event loop about a tenth of a core and delayed the frames it was reading.
+
+After a reconnect the writer holds still (no target) until the service gives it a new one, so a
+re-armed arm never moves to a target computed before the link dropped.
 """
 
 from __future__ import annotations
@@ -29,13 +34,15 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, TypeAlias
 
 from teleop.arms.base import ArmDriver, SetpointSent, Target, Telemetry
 from teleop.errors import ArmCommandError, ArmConnectionError, ArmError, ProtectiveStopError
 from teleop.logs import get_logger
 
 ArmAction = Literal["stream", "hold", "servo_stop", "protective_stop"]
+# What the writer thread reports, in order: a set-point, a telemetry reading, a link change.
+Report: TypeAlias = SetpointSent | Telemetry | tuple[bool, str]
 
 
 @dataclass
@@ -65,6 +72,7 @@ class ArmWriter:
         on_telemetry: Callable[[str, Telemetry], None],
         on_link: Callable[[str, bool, str], None],
         telemetry_hz: float = 125.0,
+        report_interval_s: float = 0.01,
         reconnect_initial_s: float = 0.2,
         reconnect_max_s: float = 2.0,
     ) -> None:
@@ -77,6 +85,10 @@ class ArmWriter:
         self._on_telemetry = on_telemetry
         self._on_link = on_link
         self._telemetry_every = max(1, round(rate_hz / telemetry_hz))
+        self._report_interval_ns = int(report_interval_s * 1e9)
+        self._outbox: deque[Report] = deque()
+        self._last_wake_ns = 0
+        self._reported_modes: tuple[int, int, int] | None = None
         self._reconnect_initial_s = reconnect_initial_s
         self._reconnect_max_s = reconnect_max_s
         self._lock = threading.Lock()
@@ -147,15 +159,44 @@ class ArmWriter:
                 self._log.error("arm writer did not stop in time", timeout_s=timeout_s)
             except Exception as exc:  # the thread's own failure is already logged
                 self._log.debug("arm writer ended with error", error=str(exc))
+        self.deliver()  # the last set-points and telemetry, so the recording has them all
         self._executor.shutdown(wait=False)
 
     # -- the writer thread ---------------------------------------------------------------
 
-    def _post(self, callback: Callable[..., None], *args: object) -> None:
+    def deliver(self) -> None:
+        """On the loop thread: hand everything the writer reported so far to the callbacks."""
+        outbox = self._outbox
+        while outbox:
+            item = outbox.popleft()
+            if isinstance(item, SetpointSent):
+                self._on_setpoint(item)
+            elif isinstance(item, Telemetry):
+                self._on_telemetry(self.name, item)
+            else:
+                self._on_link(self.name, item[0], item[1])
+
+    def _report(self, item: Report, urgent: bool) -> None:
+        """Queue a report; wake the loop now if urgent or the last wake-up is old enough."""
+        self._outbox.append(item)
+        now = time.monotonic_ns()
+        if not urgent and now - self._last_wake_ns < self._report_interval_ns:
+            return
+        self._last_wake_ns = now
         try:
-            self._loop.call_soon_threadsafe(callback, *args)
+            self._loop.call_soon_threadsafe(self.deliver)
         except RuntimeError:  # the loop is closed: the daemon is going away
             pass
+
+    def _report_link(self, up: bool, reason: str) -> None:
+        self._reported_modes = None  # the first telemetry of a new link is always urgent
+        self._report((up, reason), urgent=True)
+
+    def _report_telemetry(self, telemetry: Telemetry) -> None:
+        modes = (telemetry.robot_mode, telemetry.safety_mode, telemetry.runtime_state)
+        urgent = modes != self._reported_modes
+        self._reported_modes = modes
+        self._report(telemetry, urgent)
 
     def _run(self) -> None:
         delay = self._reconnect_initial_s
@@ -167,7 +208,7 @@ class ArmWriter:
                 except ArmError as exc:
                     if not down_reported:
                         down_reported = True
-                        self._post(self._on_link, self.name, False, str(exc))
+                        self._report_link(False, str(exc))
                     self._stopping.wait(delay)
                     delay = min(delay * 2.0, self._reconnect_max_s)
                     continue
@@ -177,7 +218,7 @@ class ArmWriter:
                 self.stats.connects += 1
                 with self._lock:
                     self._target = None  # never resume toward a pre-disconnect target
-                self._post(self._on_link, self.name, True, "connected")
+                self._report_link(True, "connected")
                 try:
                     self._servo_loop()
                 except (ArmConnectionError, ArmCommandError) as exc:
@@ -186,7 +227,7 @@ class ArmWriter:
                     # link, so the other arm halts and this one reconnects and waits for re-arm.
                     self.stats.link_losses += 1
                     down_reported = True
-                    self._post(self._on_link, self.name, False, str(exc))
+                    self._report_link(False, str(exc))
                 finally:
                     self.connected = False
                     if self._stopping.is_set():
@@ -259,8 +300,7 @@ class ArmWriter:
                 if sent and target is not None and seq != sent_seq:
                     sent_seq = seq
                     self.stats.setpoints += 1
-                    self._post(
-                        self._on_setpoint,
+                    self._report(
                         SetpointSent(
                             arm=self.name,
                             pose=target.pose,
@@ -268,11 +308,12 @@ class ArmWriter:
                             frame_received_ns=target.frame_received_ns,
                             sent_ns=time.monotonic_ns(),
                         ),
+                        urgent=False,
                     )
             cycle += 1
             self.stats.cycles = cycle
             if cycle % self._telemetry_every == 0:
-                self._post(self._on_telemetry, self.name, self.driver.read_telemetry())
+                self._report_telemetry(self.driver.read_telemetry())
             # Next tick one period after this send; a new target or action wakes us early.
             deadline = (deadline if scheduled else now) + period_ns
             if deadline < now:  # fell behind (overload): do not burst to catch up

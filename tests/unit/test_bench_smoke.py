@@ -8,6 +8,8 @@ import importlib
 import math
 import os
 import sys
+import threading
+import time
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -87,6 +89,23 @@ def test_loop_lag_probe_returns_one_value_per_sleep(common: ModuleType) -> None:
     values = asyncio.run(common.loop_lag_ms(0.05))
     assert len(values) >= 5
     assert all(isinstance(v, float) for v in values)
+
+
+def test_wake_lag_probe_sees_a_blocked_loop(common: ModuleType) -> None:
+    """A callback posted while the loop is blocked for 30 ms waits about that long; the
+    probe stops its thread by itself."""
+
+    async def scenario() -> list[float]:
+        probe = asyncio.create_task(common.loop_wake_lag_ms(0.2, interval_s=0.002))
+        await asyncio.sleep(0.05)
+        time.sleep(0.03)  # noqa: ASYNC251 - block the loop on purpose: posts queue up
+        return list(await probe)
+
+    values = asyncio.run(scenario())
+    assert len(values) >= 20
+    assert max(values) >= 20.0, max(values)
+    assert min(values) >= 0.0
+    assert not any(t.name == "bench-wake-probe" for t in threading.enumerate())
 
 
 def _sp(pipeline: ModuleType, frame_id: int, pose: tuple[float, ...], sent: int) -> Any:

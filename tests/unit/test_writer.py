@@ -240,3 +240,112 @@ def test_controller_safety_stop_pauses_commands_until_recovered() -> None:
 
     sent, _ = asyncio.run(_with_writer(arm, scenario))
     assert [s.frame_id for s in sent] == [1, 3]
+
+
+# -- the outbox: reports to the loop, batched, in order ----------------------------------------
+
+
+async def _run_reporting_writer(
+    arm: RecordingArm, scenario: object, report_interval_s: float
+) -> tuple[list[tuple[str, object]], int, ArmWriter]:
+    """Run a writer that logs every report it delivers (kind, payload) and counts wake-ups."""
+    loop = asyncio.get_running_loop()
+    reports: list[tuple[str, object]] = []
+    writer = ArmWriter(
+        "left",
+        arm,
+        rate_hz=500.0,
+        loop=loop,
+        on_setpoint=lambda s: reports.append(("setpoint", s)),
+        on_telemetry=lambda _a, t: reports.append(("telemetry", t)),
+        on_link=lambda _a, up, _r: reports.append(("link", up)),
+        report_interval_s=report_interval_s,
+        reconnect_initial_s=0.01,
+        reconnect_max_s=0.05,
+    )
+    wakeups = 0
+    deliver = writer.deliver
+
+    def counting_deliver() -> None:
+        nonlocal wakeups
+        wakeups += 1
+        deliver()
+
+    writer.deliver = counting_deliver  # type: ignore[method-assign]
+    writer.start()
+    try:
+        assert callable(scenario)
+        await scenario(writer, reports)
+    finally:
+        await writer.stop()
+    return reports, wakeups, writer
+
+
+def test_reports_are_batched_but_none_is_lost() -> None:
+    """With a 50 ms report interval, 0.4 s of new targets every 2 ms wakes the loop about
+    ten times, not once per set-point, and after stop every set-point has been delivered."""
+    arm = RecordingArm()
+
+    async def scenario(writer: ArmWriter, _reports: object) -> None:
+        await _wait(lambda: writer.connected)
+        writer.set_action("stream")
+        for i in range(200):
+            writer.set_target(_target(i, 0.0001 * (i % 10)))
+            await asyncio.sleep(0.002)
+
+    reports, wakeups, writer = asyncio.run(_run_reporting_writer(arm, scenario, 0.05))
+    setpoints = [p for kind, p in reports if kind == "setpoint"]
+    assert len(setpoints) == writer.stats.setpoints > 50
+    ids = [p.frame_id for p in setpoints]  # type: ignore[attr-defined]
+    assert ids == sorted(ids), "set-points delivered out of order"
+    # Two urgent wake-ups (link up, first telemetry), then about one per 50 ms.
+    assert wakeups <= 2 + 0.5 / 0.05 + 3, f"{wakeups} wake-ups for {len(setpoints)} set-points"
+    assert reports[0] == ("link", True), "the link report must come before any telemetry"
+
+
+def test_a_safety_mode_change_is_reported_at_once() -> None:
+    """Telemetry whose safety mode changed wakes the loop immediately, even though routine
+    reports wait for a (here 10 s) report interval."""
+    arm = RecordingArm()
+    seen_after_ms: list[float] = []
+
+    async def scenario(writer: ArmWriter, reports: list[tuple[str, object]]) -> None:
+        await _wait(lambda: writer.connected)
+        await _wait(lambda: any(kind == "telemetry" for kind, _ in reports))
+        t0 = time.monotonic()
+        arm.trigger_protective_stop()  # raised inside the controller
+
+        def stop_seen() -> bool:
+            return any(
+                kind == "telemetry" and p.safety_mode != 1  # type: ignore[attr-defined]
+                for kind, p in reports
+            )
+
+        await _wait(stop_seen, within_s=1.0)
+        seen_after_ms.append((time.monotonic() - t0) * 1000)
+        await asyncio.sleep(0.1)  # routine telemetry (same modes): held back until stop
+
+    reports, _, _ = asyncio.run(_run_reporting_writer(arm, scenario, 10.0))
+    assert seen_after_ms and seen_after_ms[0] < 100.0
+    kinds = [kind for kind, _ in reports]
+    assert kinds.count("telemetry") > 3  # the routine ones came too, at the latest at stop
+
+
+def test_link_loss_is_reported_at_once_and_after_queued_telemetry() -> None:
+    """A lost link is delivered immediately, after the telemetry queued before it (so the
+    service never sees a pre-loss pose after the loss)."""
+    arm = RecordingArm()
+
+    async def scenario(writer: ArmWriter, reports: list[tuple[str, object]]) -> None:
+        await _wait(lambda: writer.connected)
+        writer.set_action("stream")
+        writer.set_target(_target(1, 0.01))
+        await asyncio.sleep(0.03)
+        arm.fail_next_telemetry = True
+        await _wait(lambda: ("link", False) in reports, within_s=1.0)
+
+    reports, _, _ = asyncio.run(_run_reporting_writer(arm, scenario, 10.0))
+    down = reports.index(("link", False))
+    up_again = reports.index(("link", True), down)
+    between = [kind for kind, _ in reports[down + 1 : up_again]]
+    assert "telemetry" not in between, "telemetry delivered between a link loss and re-link"
