@@ -1,4 +1,5 @@
-"""UR3e kinematics: forward, inverse (damped least squares), rotation vectors, limits.
+"""UR3e kinematics: forward, inverse (closed form and damped least squares), rotation vectors,
+limits.
 
 Conventions (as ur_rtde and the UR controller use them):
 
@@ -13,7 +14,13 @@ Public names (stable; ``teleop.mapping`` and the controller simulator import the
 ``HOME_Q``, ``HOME_POSE``, ``REACH``, ``forward``, ``forward_matrix``, ``jacobian``,
 ``forward_and_jacobian``,
 ``inverse``, ``reachable``, ``within_joint_limits``, ``rotvec_to_matrix``,
-``matrix_to_rotvec``, ``pose_to_matrix``, ``matrix_to_pose``, ``pose_error``.
+``matrix_to_rotvec``, ``pose_to_matrix``, ``matrix_to_pose``, ``pose_error``,
+``inverse_all``, ``inverse_near``, ``branch_of``, ``Branch``.
+
+Two inverses: ``inverse_all`` / ``inverse_near`` are the closed-form solution of UR-type arms
+(up to 8 solutions, one per shoulder/elbow/wrist branch; ``inverse_near`` keeps the seed's
+branch; about 10 us in plain floats); ``inverse`` iterates damped least squares from a seed
+(tens to hundreds of us, on whichever branch the iteration lands).
 
 Home: ``HOME_Q = (-2.1814, -1.6427, 1.8923, -1.8204, -1.5708, -0.6106)`` rad puts the flange
 at (0.050, 0.300, 0.250) m with the tool z axis pointing straight down (rotation vector
@@ -353,6 +360,325 @@ def _finish(q: FloatArray, seed: FloatArray) -> Joints | None:
 def reachable(pose: Sequence[float] | FloatArray, q_seed: Sequence[float] | FloatArray) -> bool:
     """True when ``inverse(pose, q_seed)`` finds joints within limits."""
     return inverse(pose, q_seed) is not None
+
+
+# -- closed-form inverse kinematics -----------------------------------------------------------
+#
+# The UR geometry (alpha = pi/2, 0, 0, pi/2, -pi/2, 0; d2 = d3 = 0) gives the classic 8-way
+# solution. With the frame-1 axes x1 = (c1, s1, 0), y1 = (0, 0, 1), z1 = (s1, -c1, 0) (z1 is the
+# common axis of joints 2, 3 and 4):
+#
+# * the wrist centre w = p - d6 z6 (origin of frame 5) satisfies w . z1 = d4, so
+#   q1 = atan2(wy, wx) + asin(d4 / r) or + pi - asin(d4 / r), r = |(wx, wy)|;
+# * z6 . z1 = cos q5, x6 . z1 = cos q6 sin q5 and y6 . z1 = -sin q6 sin q5;
+# * z4 = -(sin q6 x6 + cos q6 y6) and x4 = cos q5 (cos q6 x6 - sin q6 y6) - sin q5 z6 (valid
+#   for every q5), so o4 = w - d5 z4, and o4 - o1 - d4 z1 = a2 x2 + a3 x3 is a planar
+#   two-link problem in the x1-y1 plane for q2 and q3; q2 + q3 + q4 is the angle of x4 there.
+#
+# Branch labels (each +1 or -1): shoulder = sign(w . x1) (the wrist centre in front of or
+# behind the shoulder), elbow = sign(sin q3), wrist = sign(sin q5). For one pose each label
+# triple gives one solution (mod 2 pi). The shoulder and elbow labels can only change where the
+# pose leaves the reachable set (w on the d4 cylinder, arm stretched or folded flat), so a
+# continuous motion inside the workspace keeps them; the wrist label changes only through the
+# wrist singularity sin q5 = 0.
+
+Branch = tuple[int, int, int]
+"""Configuration branch labels ``(shoulder, elbow, wrist)``, each +1 or -1 (see
+:func:`branch_of`)."""
+
+_TWO_PI = 2.0 * math.pi
+# Below this |sin q5| the wrist is singular: only q4 + q6 (or q4 - q6) is determined, so q6
+# is chosen (the seed's, or 0) instead of taking atan2 of two rounding errors (the pose error
+# of any choice is below |sin q5| times the arm's size).
+_WRIST_SINGULAR = 1e-10
+# A seed whose branch indicator is this close to zero sits on the boundary between two
+# branches; both count as its own.
+_BRANCH_EDGE = 1e-9
+# Every solution is checked by the DH forward model before it is returned, ten times stricter
+# than the documented 1e-6 m / 1e-6 rad so the check cannot be defeated by rounding.
+_CHECK_M = 1e-7
+_CHECK_RAD = 1e-7
+# Rounding slack for the asin/acos arguments; beyond it the pose is out of reach.
+_ARG_SLACK = 1e-12
+_D1, _, _, _D4, _D5, _D6 = DH_D
+_A2 = DH_A[1]
+_A3 = DH_A[2]
+_A_SQ = _A2 * _A2 + _A3 * _A3
+_A_2PROD = 2.0 * _A2 * _A3
+
+
+def _floats6(values: Sequence[float] | FloatArray, what: str) -> list[float]:
+    """Six finite floats; a plain tuple or list skips numpy (a few us on the hot path)."""
+    if isinstance(values, tuple | list) and len(values) == 6:
+        try:
+            out = [float(v) for v in values]
+        except TypeError:
+            out = (_as_pose(values) if what == "pose" else _as_joints(values, what)).tolist()
+    else:
+        out = (_as_pose(values) if what == "pose" else _as_joints(values, what)).tolist()
+    for v in out:
+        if not math.isfinite(v):
+            raise ValueError(f"{what} must be finite, got {out}")
+    return out
+
+
+def _rotation(rx: float, ry: float, rz: float) -> tuple[float, ...]:
+    """Rotation vector -> the 3x3 matrix as 9 floats, row-major (Rodrigues, plain floats)."""
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if angle < 1e-12:
+        return (1.0, -rz, ry, rz, 1.0, -rx, -ry, rx, 1.0)
+    kx = rx / angle
+    ky = ry / angle
+    kz = rz / angle
+    s = math.sin(angle)
+    c = math.cos(angle)
+    v = 1.0 - c
+    return (
+        c + kx * kx * v,
+        kx * ky * v - kz * s,
+        kx * kz * v + ky * s,
+        ky * kx * v + kz * s,
+        c + ky * ky * v,
+        ky * kz * v - kx * s,
+        kz * kx * v - ky * s,
+        kz * ky * v + kx * s,
+        c + kz * kz * v,
+    )
+
+
+def _flange(q: Sequence[float]) -> tuple[float, ...]:
+    """The DH forward model as :func:`forward_matrix`, top 3x4 rows as 12 floats, no numpy."""
+    r00, r01, r02, r03 = 1.0, 0.0, 0.0, 0.0
+    r10, r11, r12, r13 = 0.0, 1.0, 0.0, 0.0
+    r20, r21, r22, r23 = 0.0, 0.0, 1.0, 0.0
+    for i in range(6):
+        ct = math.cos(q[i])
+        st = math.sin(q[i])
+        ca = _CA[i]
+        sa = _SA[i]
+        a = DH_A[i]
+        d = DH_D[i]
+        s01 = -st * ca
+        s02 = st * sa
+        s11 = ct * ca
+        s12 = -ct * sa
+        r00, r01, r02, r03 = (
+            r00 * ct + r01 * st,
+            r00 * s01 + r01 * s11 + r02 * sa,
+            r00 * s02 + r01 * s12 + r02 * ca,
+            (r00 * ct + r01 * st) * a + r02 * d + r03,
+        )
+        r10, r11, r12, r13 = (
+            r10 * ct + r11 * st,
+            r10 * s01 + r11 * s11 + r12 * sa,
+            r10 * s02 + r11 * s12 + r12 * ca,
+            (r10 * ct + r11 * st) * a + r12 * d + r13,
+        )
+        r20, r21, r22, r23 = (
+            r20 * ct + r21 * st,
+            r20 * s01 + r21 * s11 + r22 * sa,
+            r20 * s02 + r21 * s12 + r22 * ca,
+            (r20 * ct + r21 * st) * a + r22 * d + r23,
+        )
+    return (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23)
+
+
+def _reproduces(q: Sequence[float], rot: tuple[float, ...], p: Sequence[float]) -> bool:
+    """True when the forward model at ``q`` is within _CHECK_M / _CHECK_RAD of the target."""
+    f = _flange(q)
+    dx = f[3] - p[0]
+    dy = f[7] - p[1]
+    dz = f[11] - p[2]
+    if dx * dx + dy * dy + dz * dz > _CHECK_M * _CHECK_M:
+        return False
+    # |R_a - R_b|_F^2 = 8 sin^2(angle / 2) ~ 2 angle^2 for the angle between the rotations.
+    e = 0.0
+    for fi, ri in zip((f[0], f[1], f[2], f[4], f[5], f[6], f[8], f[9], f[10]), rot, strict=True):
+        e += (fi - ri) * (fi - ri)
+    return e <= 2.0 * _CHECK_RAD * _CHECK_RAD
+
+
+def _solve(
+    rot: tuple[float, ...],
+    p: Sequence[float],
+    shoulder: int,
+    elbow: int,
+    wrist: int,
+    q6_singular: float,
+) -> list[float] | None:
+    """The solution on one branch (angles not wrapped), or None when the pose is out of reach
+    on it. ``q6_singular`` is used for q6 when the wrist is singular. Not checked by FK."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = rot
+    # Wrist centre: back from the flange along the tool z axis.
+    wx = p[0] - _D6 * r02
+    wy = p[1] - _D6 * r12
+    wz = p[2] - _D6 * r22
+    r = math.hypot(wx, wy)
+    if r * (1.0 + _ARG_SLACK) < _D4:
+        return None  # inside the d4 cylinder round the base axis: nothing reaches it
+    lateral = math.asin(min(_D4 / r, 1.0))
+    q1 = math.atan2(wy, wx) + (lateral if shoulder > 0 else math.pi - lateral)
+    c1 = math.cos(q1)
+    s1 = math.sin(q1)
+    # z6 . z1 = cos q5; x6 . z1 = cos q6 sin q5 and y6 . z1 = -sin q6 sin q5, so |sin q5| is
+    # their length: accurate down to rounding, where sqrt(1 - cos^2) would be noise below 1e-8.
+    c5 = r02 * s1 - r12 * c1
+    x6z1 = r00 * s1 - r10 * c1
+    y6z1 = r01 * s1 - r11 * c1
+    s5 = math.hypot(x6z1, y6z1) * wrist
+    q5 = math.atan2(s5, c5)
+    if abs(s5) > _WRIST_SINGULAR:
+        q6 = math.atan2(-y6z1 * wrist, x6z1 * wrist)
+    else:
+        q6 = q6_singular
+    c6 = math.cos(q6)
+    s6 = math.sin(q6)
+    # Joint-5 axis z4 and the x4 axis, from the tool axes.
+    z4x = -(s6 * r00 + c6 * r01)
+    z4y = -(s6 * r10 + c6 * r11)
+    z4z = -(s6 * r20 + c6 * r21)
+    x4x = c5 * (c6 * r00 - s6 * r01) - s5 * r02
+    x4y = c5 * (c6 * r10 - s6 * r11) - s5 * r12
+    x4z = c5 * (c6 * r20 - s6 * r21) - s5 * r22
+    # Origin of frame 4, in the x1-y1 plane relative to the shoulder (the d4 offset along z1
+    # drops out of the x1 component).
+    px = (wx - _D5 * z4x) * c1 + (wy - _D5 * z4y) * s1
+    py = wz - _D5 * z4z - _D1
+    cos3 = (px * px + py * py - _A_SQ) / _A_2PROD
+    if abs(cos3) > 1.0 + _ARG_SLACK:
+        return None  # the forearm cannot stretch (or fold) that far
+    q3 = math.acos(max(-1.0, min(1.0, cos3)))
+    if elbow < 0:
+        q3 = -q3
+    q2 = math.atan2(py, px) - math.atan2(_A3 * math.sin(q3), _A2 + _A3 * math.cos(q3))
+    q234 = math.atan2(x4z, x4x * c1 + x4y * s1)
+    return [q1, q2, q3, q234 - q2 - q3, q5, q6]
+
+
+def _same_angles(a: Sequence[float], b: Sequence[float]) -> bool:
+    """True when every angle of ``a`` equals that of ``b`` within 1e-9 rad (mod 2 pi)."""
+    for x, y in zip(a, b, strict=True):
+        if abs(math.remainder(x - y, _TWO_PI)) >= 1e-9:
+            return False
+    return True
+
+
+def _wrap_pi(angle: float) -> float:
+    """The equivalent angle in (-pi, pi]."""
+    a = math.remainder(angle, _TWO_PI)
+    return math.pi if a <= -math.pi else a
+
+
+def _near_within_limits(sol: list[float], seed: Sequence[float]) -> list[float] | None:
+    """Each angle moved by whole turns to the equivalent closest to the seed's; None when one
+    of them is then outside the joint limits."""
+    out = []
+    for i in range(6):
+        s = seed[i]
+        a = s + math.remainder(sol[i] - s, _TWO_PI)
+        if a < JOINT_LOWER[i] or a > JOINT_UPPER[i]:
+            return None
+        out.append(a)
+    return out
+
+
+def _indicators(q: Sequence[float]) -> tuple[float, float, float]:
+    """The quantities whose signs are the branch labels at ``q``: ``w . x1`` (m),
+    ``sin q3`` and ``sin q5`` (the first is ``a2 cos q2 + a3 cos(q2 + q3) + d5 sin(q2 + q3 +
+    q4)``, the wrist centre's reach along x1 worked out from the DH chain)."""
+    q23 = q[1] + q[2]
+    shoulder = _A2 * math.cos(q[1]) + _A3 * math.cos(q23) + _D5 * math.sin(q23 + q[3])
+    return shoulder, math.sin(q[2]), math.sin(q[4])
+
+
+def branch_of(q: Sequence[float] | FloatArray) -> Branch:
+    """The configuration branch ``(shoulder, elbow, wrist)`` of joints ``q``, each +1 or -1:
+    shoulder +1 when the wrist centre is on the +x1 side of the shoulder (``x1 = (cos q1,
+    sin q1, 0)``), elbow the sign of ``sin q3``, wrist the sign of ``sin q5``. A zero
+    indicator (exactly on a boundary) counts as +1. ``inverse_all`` returns at most one
+    solution per branch, except at a singularity, where two branches coincide."""
+    qs = _floats6(q, "q")
+    return _labels(_indicators(qs))
+
+
+def _labels(ind: tuple[float, float, float]) -> Branch:
+    s, e, w = ind
+    return (1 if s >= 0.0 else -1, 1 if e >= 0.0 else -1, 1 if w >= 0.0 else -1)
+
+
+_ALL_BRANCHES: tuple[Branch, ...] = tuple(
+    (s, e, w) for s in (1, -1) for e in (1, -1) for w in (1, -1)
+)
+
+
+def inverse_all(pose: Sequence[float] | FloatArray) -> list[Joints]:
+    """Every joint solution of ``pose`` (closed form, up to 8), each angle in (-pi, pi].
+
+    Each solution is checked against the forward model (1e-7 m / 1e-7 rad) and dropped if it
+    does not reproduce the pose; solutions that coincide (at a singularity) are returned once.
+    At the wrist singularity (sin q5 ~ 0) q6 is set to 0 and q4 takes up the rest. Every
+    angle in (-pi, pi] is within the joint limits. An unreachable pose gives ``[]``. Raises
+    ValueError on malformed input.
+    """
+    v = _floats6(pose, "pose")
+    rot = _rotation(v[3], v[4], v[5])
+    p = v[:3]
+    out: list[Joints] = []
+    for shoulder, elbow, wrist in _ALL_BRANCHES:
+        sol = _solve(rot, p, shoulder, elbow, wrist, 0.0)
+        if sol is None:
+            continue
+        q = [_wrap_pi(a) for a in sol]
+        if not _reproduces(q, rot, p):
+            continue
+        if any(_same_angles(q, seen) for seen in out):
+            continue
+        out.append((q[0], q[1], q[2], q[3], q[4], q[5]))
+    return out
+
+
+def inverse_near(
+    pose: Sequence[float] | FloatArray, q_seed: Sequence[float] | FloatArray
+) -> Joints | None:
+    """The closed-form solution of ``pose`` on the seed's configuration branch, nearest the seed.
+
+    The branch is :func:`branch_of` ``(q_seed)``, decided by sign tests on the seed's own
+    angles; when a seed indicator is within 1e-9 of zero (the seed is on a singular boundary)
+    both sides count. Each joint is the equivalent angle (mod 2 pi) closest to the seed's, and
+    must then lie within ``JOINT_LOWER``..``JOINT_UPPER`` (no unwinding by a turn: the arm
+    follows continuously). At the wrist singularity q6 is kept at the seed's. Returns None
+    when the pose is out of reach, reachable only on another branch, or only outside the joint
+    limits; the result reproduces the pose within 1e-7 m / 1e-7 rad. Raises ValueError on
+    malformed input.
+
+    This is the check a continuously servoing arm needs: under servoL the controller follows
+    the nearest solution and cannot jump branches.
+    """
+    v = _floats6(pose, "pose")
+    seed = _floats6(q_seed, "q_seed")
+    rot = _rotation(v[3], v[4], v[5])
+    p = v[:3]
+    ind = _indicators(seed)
+    choices = [(1, -1) if abs(x) < _BRANCH_EDGE else ((1,) if x > 0.0 else (-1,)) for x in ind]
+    best: list[float] | None = None
+    best_d2 = math.inf
+    for shoulder in choices[0]:
+        for elbow in choices[1]:
+            for wrist in choices[2]:
+                sol = _solve(rot, p, shoulder, elbow, wrist, seed[5])
+                if sol is None:
+                    continue
+                q = _near_within_limits(sol, seed)
+                if q is None:
+                    continue
+                d2 = 0.0
+                for a, s in zip(q, seed, strict=True):
+                    d2 += (a - s) * (a - s)
+                if d2 < best_d2 and _reproduces(q, rot, p):
+                    best, best_d2 = q, d2
+    if best is None:
+        return None
+    return (best[0], best[1], best[2], best[3], best[4], best[5])
 
 
 HOME_POSE: Pose = forward(HOME_Q)

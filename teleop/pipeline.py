@@ -58,14 +58,26 @@ def mapping_params(settings: Settings, arm: ArmName) -> MappingParams:
 
 
 class IKReachability:
-    """Joint-limit check of a target by inverse kinematics, warm-started from the last solution.
+    """Joint-space check of a target: closed-form inverse kinematics on the arm's branch.
 
-    Consecutive targets are close (motion limits), so seeding with the previous solution
-    converges in one or two iterations and stays on the same branch as the arm. A target within
+    Each target is solved with :func:`teleop.kinematics.inverse_near` seeded with the last
+    solution (initially ``seed``, home): the solution must be on the same shoulder, elbow and
+    wrist branch as that seed, with each joint the equivalent angle nearest the seed's and
+    inside the joint limits, because under servoL the controller follows the nearest solution
+    continuously and cannot jump branches or unwind a joint by a turn. A target within
     ``reuse_m`` / ``reuse_rad`` of the last verified one is accepted without solving again:
     the workspace sphere keeps 5 cm inside the arm's reach and the box keeps the wrist off the
     base axis, so reachability does not change within that distance (at the 0.25 m/s limit
     the solver then runs about every seventh frame).
+
+    There is no retry from home on failure. The damped-least-squares check had one, for a
+    warm start that did not converge; the closed form always finds the seed-branch solution
+    when there is one, so a retry from home could only add a solution on home's branch where
+    the arm is on another, or one a whole turn of a joint away from where it is. Without it,
+    nothing is accepted that needs a branch flip (the old check could accept such a target
+    through its retry, or when the iteration wrapped the elbow past +-pi). The closed form is
+    also exact at the edge of reach, where the DLS accepted a target up to its 0.1 mm
+    tolerance beyond the stretched arm.
     """
 
     def __init__(
@@ -75,11 +87,15 @@ class IKReachability:
         reuse_m: float = 0.015,
         reuse_rad: float = 0.1,
     ) -> None:
-        self._home = seed
         self._seed = seed
         self._verified: Pose | None = None
         self._reuse_m2 = reuse_m * reuse_m
         self._reuse_rad2 = reuse_rad * reuse_rad
+
+    @property
+    def joints(self) -> kinematics.Joints:
+        """The last solution (the seed of the next solve)."""
+        return self._seed
 
     def __call__(self, pose: Pose) -> bool:
         last = self._verified
@@ -88,15 +104,7 @@ class IKReachability:
             r2 = sum((a - b) ** 2 for a, b in zip(pose[3:], last[3:], strict=True))
             if d2 <= self._reuse_m2 and r2 <= self._reuse_rad2:
                 return True
-        q = kinematics.inverse(
-            pose,
-            self._seed,
-            position_tolerance=1e-4,
-            orientation_tolerance=1e-3,
-            max_iterations=20,
-        )
-        if q is None:  # maybe the warm start went astray: one try from home
-            q = kinematics.inverse(pose, self._home)
+        q = kinematics.inverse_near(pose, self._seed)
         if q is None:
             return False
         self._seed = q
