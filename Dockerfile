@@ -1,5 +1,6 @@
 # teleop daemon image. The control PC needs host networking to reach the arms and the tracking
-# service: docker run --network host -v /etc/teleop:/etc/teleop teleop
+# service, and an rtprio limit so the servo threads may run at real-time priority:
+# docker run --network host --ulimit rtprio=20 -v /etc/teleop:/etc/teleop teleop
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \

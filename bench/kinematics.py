@@ -4,16 +4,16 @@ reachability check (:class:`teleop.pipeline.IKReachability`) on a realistic path
 Path: the flange at home orientation moving on ``x = x_home + A sin(w t)`` with A = 0.1 m
 and peak speed ``A w`` = 0.25 m/s (the mapping's speed limit), sampled at 120 Hz (the Leap
 frame rate). The solver rows time the solves the check actually makes on that path: the
-(seed, target) pairs where it did not reuse a verified target (about every seventh frame),
+(seed, target) pairs it solves (every frame: the check has no reuse shortcut by default),
 each solve timed on its own with ``perf_counter_ns``; p50 and p99 over all of them and all
 repeats. ``inverse_near`` is the closed form on the seed's branch; ``inverse`` is the damped
 least squares warm-started from the same seed with the tolerances the check used before
 (1e-4 m, 1e-3 rad, 20 iterations). The check rows time every call of a fresh check over the
-whole path (the reuse shortcut included), for the closed-form check and for the previous
-DLS one. Goal: the closed-form solve and the check per call <= 50 us at p99 (the whole
-frame -> set-point path has a 1 ms p99 budget, for two arms). The garbage collector is run
-before each timed block, not disabled. On the shared 2-core box a busy neighbour inflates the
-p99s.
+whole path, for the closed-form check and for the previous DLS one (which reused a target
+verified within 15 mm / 0.1 rad). Goal: the closed-form solve and the check per call
+<= 50 us at p99 (the whole frame -> set-point path has a 1 ms p99 budget, for two arms).
+The garbage collector is run before each timed block, not disabled. On the shared 2-core box
+a busy neighbour inflates the p99s.
 
 Run: ``python -m bench.kinematics`` (``--quick`` for a shorter path and fewer repeats).
 """

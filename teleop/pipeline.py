@@ -64,11 +64,11 @@ class IKReachability:
     solution (initially ``seed``, home): the solution must be on the same shoulder, elbow and
     wrist branch as that seed, with each joint the equivalent angle nearest the seed's and
     inside the joint limits, because under servoL the controller follows the nearest solution
-    continuously and cannot jump branches or unwind a joint by a turn. A target within
-    ``reuse_m`` / ``reuse_rad`` of the last verified one is accepted without solving again:
-    the workspace sphere keeps 5 cm inside the arm's reach and the box keeps the wrist off the
-    base axis, so reachability does not change within that distance (at the 0.25 m/s limit
-    the solver then runs about every seventh frame).
+    continuously and cannot jump branches or unwind a joint by a turn. Every target is solved
+    (about 12 us p50, 22 us p99). ``reuse_m`` / ``reuse_rad`` (default 0: off) accept a target
+    that close to the last verified one without solving; that shortcut is not exact (with a
+    tilted tool, a target a few millimetres beyond reach can sit within 15 mm of a reachable
+    one), which is why it is off now that solving is cheap.
 
     There is no retry from home on failure. The damped-least-squares check had one, for a
     warm start that did not converge; the closed form always finds the seed-branch solution
@@ -84,8 +84,8 @@ class IKReachability:
         self,
         seed: kinematics.Joints = kinematics.HOME_Q,
         *,
-        reuse_m: float = 0.015,
-        reuse_rad: float = 0.1,
+        reuse_m: float = 0.0,
+        reuse_rad: float = 0.0,
     ) -> None:
         self._seed = seed
         self._verified: Pose | None = None
@@ -99,7 +99,7 @@ class IKReachability:
 
     def __call__(self, pose: Pose) -> bool:
         last = self._verified
-        if last is not None:
+        if last is not None and self._reuse_m2 > 0.0:
             d2 = sum((a - b) ** 2 for a, b in zip(pose[:3], last[:3], strict=True))
             r2 = sum((a - b) ** 2 for a, b in zip(pose[3:], last[3:], strict=True))
             if d2 <= self._reuse_m2 and r2 <= self._reuse_rad2:

@@ -54,6 +54,7 @@ from teleop import __version__
 from teleop.arms.base import SetpointSent, Telemetry
 from teleop.errors import RecordingError
 from teleop.frames import Frame
+from teleop.realtime import set_thread_priority
 
 __all__ = [
     "GENERIC_SCHEMA_NAME",
@@ -544,6 +545,7 @@ class Recorder:
         compression: bool = True,
         slice_s: float = 0.0002,
         yield_s: float = 0.0002,
+        realtime_priority: int = 0,
     ) -> None:
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
@@ -562,6 +564,7 @@ class Recorder:
         self._compression = compression
         self._slice_s = slice_s
         self._yield_s = yield_s
+        self._realtime_priority = realtime_priority
 
         self._queue: collections.deque[_Item] = collections.deque()
         self._closed = False  # no more record() accepted
@@ -710,6 +713,9 @@ class Recorder:
     # -- writer thread -----------------------------------------------------------------------
 
     def _run(self) -> None:
+        # It takes the GIL too: at normal priority, preempted while holding it, it would make
+        # the real-time loop and writers wait (see teleop.realtime).
+        set_thread_priority(self._realtime_priority)
         writer = self._writer
         assert writer is not None and self._file is not None
         queue = self._queue

@@ -51,6 +51,7 @@ from teleop.logs import get_logger
 from teleop.mapping import MappedTarget
 from teleop.pipeline import build_engine
 from teleop.queues import LatestQueue
+from teleop.realtime import reset_thread_priority, set_thread_priority
 from teleop.recorder import Recorder
 from teleop.settings import ArmSettings, Settings, settings_to_toml
 from teleop.tracking import FrameLimits, TrackingClient, TrackingStats
@@ -60,8 +61,8 @@ log = get_logger("teleop.service")
 GIL_SWITCH_INTERVAL_S = 0.0002
 
 
-def build_driver(arm: ArmName, settings: ArmSettings) -> ArmDriver:
-    """The driver named by ``arms.<arm>.backend``."""
+def build_driver(arm: ArmName, settings: ArmSettings, rt_priority: int = 0) -> ArmDriver:
+    """The driver named by ``arms.<arm>.backend`` (``rt_priority``: for ur_rtde's threads)."""
     if settings.backend == "sim":
         return SimulatedArm(arm, home=kinematics.HOME_POSE)
     from teleop.arms.ur import URDriver
@@ -74,6 +75,7 @@ def build_driver(arm: ArmName, settings: ArmSettings) -> ArmDriver:
         gain=settings.servo_gain,
         watchdog_min_hz=settings.watchdog_min_hz,
         stale_after_s=settings.telemetry_stale_s,
+        rt_priority=rt_priority,
     )
 
 
@@ -171,8 +173,9 @@ class Service:
         self.settings = settings
         self.calibrations = load_calibrations(settings)
         self.engine: Engine = build_engine(settings, self.calibrations)
+        self._priority = settings.loop.realtime_priority
         self._drivers = drivers or {
-            arm: build_driver(arm, getattr(settings.arms, arm)) for arm in ARM_NAMES
+            arm: build_driver(arm, getattr(settings.arms, arm), self._priority) for arm in ARM_NAMES
         }
         self._grippers = (
             grippers
@@ -250,6 +253,7 @@ class Service:
         # The writer threads must get the GIL promptly when a new target arrives; CPython's
         # default 5 ms switch interval would add up to 5 ms to the control-loop latency.
         sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+        realtime = self._priority > 0 and set_thread_priority(self._priority) is None
         if self._install_signals:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.add_signal_handler(sig, self._on_signal, sig)
@@ -295,6 +299,8 @@ class Service:
             if self._install_signals:
                 for sig in (signal.SIGINT, signal.SIGTERM):
                     loop.remove_signal_handler(sig)
+            if realtime:
+                reset_thread_priority()  # the thread outlives the daemon (tests, the demo)
         self.exit_code = 0 if fault is None else 1
         log.info("daemon stopped", exit_code=self.exit_code, reason=self._stop_reason or "fault")
         return self.exit_code
@@ -305,7 +311,11 @@ class Service:
         if self.session_path is None:
             return
         self.session_path.parent.mkdir(parents=True, exist_ok=True)
-        self.recorder = Recorder(self.session_path, metadata={"program": "teleop"})
+        self.recorder = Recorder(
+            self.session_path,
+            metadata={"program": "teleop"},
+            realtime_priority=self._priority,
+        )
         self.recorder.start()
         self.recorder.record("/settings", {"toml": settings_to_toml(self.settings)})
         self.recorder.record(
@@ -326,6 +336,7 @@ class Service:
                 on_link=self._on_arm_link,
                 reconnect_initial_s=arm_settings.reconnect_initial_s,
                 reconnect_max_s=arm_settings.reconnect_max_s,
+                realtime_priority=self._priority,
             )
             writer.set_action(self.engine.action(arm))
             writer.start()

@@ -172,9 +172,13 @@ class LoggingSettings(_Model):
 
 
 class LoopSettings(_Model):
-    """The event loop."""
+    """The event loop and the scheduling of the daemon's threads."""
 
     uvloop: bool = True
+    # SCHED_FIFO priority of the event loop, the arm writers, the recorder and ur_rtde's
+    # threads (0 = normal scheduling). Needs CAP_SYS_NICE; without it the daemon warns once
+    # and runs at normal priority.
+    realtime_priority: Annotated[int, Field(ge=0, le=99)] = 20
 
 
 class Settings(_Model):

@@ -110,6 +110,8 @@ class URDriver:
       ``init_period``/``wait_period`` pace the writer at; the receive interface streams at
       ``min(frequency, receive_hz)``;
     * ``receive_hz`` (Hz, default 125): the telemetry rate of the receive interface;
+    * ``rt_priority`` (0..99, default 0 = leave it to ur_rtde): the real-time priority
+      ur_rtde gives its receive threads;
     * ``lookahead`` (s, 0.03..0.2, default 0.1) and ``gain`` (100..2000, default 300): the
       servoL smoothing parameters;
     * ``watchdog_min_hz`` (Hz, default 20): the controller stops the program when no servo or
@@ -134,6 +136,7 @@ class URDriver:
         servo_stop_decel: float = SERVO_STOP_DECEL,
         pacing: Literal["python", "ur_rtde"] = "python",
         receive_hz: float = RECEIVE_HZ,
+        rt_priority: int = 0,
     ) -> None:
         if not (0.0 < frequency <= 500.0):
             raise ValueError(f"frequency must be in (0, 500] Hz, got {frequency}")
@@ -151,6 +154,9 @@ class URDriver:
         self.host = host
         self.frequency = frequency
         self.receive_frequency = min(frequency, receive_hz)
+        if not 0 <= rt_priority <= 99:
+            raise ValueError(f"rt_priority must be in [0, 99], got {rt_priority}")
+        self.rt_priority = rt_priority
         self.lookahead = lookahead
         self.gain = gain
         self.watchdog_min_hz = watchdog_min_hz
@@ -184,7 +190,13 @@ class URDriver:
 
         if self._control is None:
             try:
-                self._control = rtde_control.RTDEControlInterface(self.host, self.frequency)
+                self._control = rtde_control.RTDEControlInterface(
+                    self.host,
+                    self.frequency,
+                    rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT,
+                    50002,
+                    self.rt_priority,
+                )
             except RuntimeError as exc:
                 raise classify_runtime_error(self.name, self.host, exc) from exc
         elif not self._control.isConnected():
@@ -192,7 +204,12 @@ class URDriver:
         if self._receive is None:
             try:
                 self._receive = rtde_receive.RTDEReceiveInterface(
-                    self.host, self.receive_frequency, TELEMETRY_VARIABLES
+                    self.host,
+                    self.receive_frequency,
+                    TELEMETRY_VARIABLES,
+                    False,
+                    False,
+                    self.rt_priority,
                 )
             except RuntimeError as exc:
                 _quietly(self._control.disconnect)

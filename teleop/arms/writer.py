@@ -39,6 +39,7 @@ from typing import Literal, TypeAlias
 from teleop.arms.base import ArmDriver, SetpointSent, Target, Telemetry
 from teleop.errors import ArmCommandError, ArmConnectionError, ArmError, ProtectiveStopError
 from teleop.logs import get_logger
+from teleop.realtime import set_thread_priority
 
 ArmAction = Literal["stream", "hold", "servo_stop", "protective_stop"]
 # What the writer thread reports, in order: a set-point, a telemetry reading, a link change.
@@ -75,6 +76,7 @@ class ArmWriter:
         report_interval_s: float = 0.01,
         reconnect_initial_s: float = 0.2,
         reconnect_max_s: float = 2.0,
+        realtime_priority: int = 0,
     ) -> None:
         self.name = name
         self.driver = driver
@@ -89,6 +91,7 @@ class ArmWriter:
         self._outbox: deque[Report] = deque()
         self._last_wake_ns = 0
         self._reported_modes: tuple[int, int, int] | None = None
+        self._realtime_priority = realtime_priority
         self._reconnect_initial_s = reconnect_initial_s
         self._reconnect_max_s = reconnect_max_s
         self._lock = threading.Lock()
@@ -199,6 +202,7 @@ class ArmWriter:
         self._report(telemetry, urgent)
 
     def _run(self) -> None:
+        set_thread_priority(self._realtime_priority)
         delay = self._reconnect_initial_s
         down_reported = False  # report a failing link once per outage, not once per retry
         try:

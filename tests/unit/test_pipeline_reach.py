@@ -59,8 +59,8 @@ def test_accepts_a_reachable_path_and_follows_it_on_home_branch() -> None:
             reached = kin.forward(q)
             assert math.dist(reached[:3], pose[:3]) < 1e-6
             previous = q
-    # The reuse shortcut: 15 mm at up to 0.25 m/s (~2 mm per frame) solves a fraction only.
-    assert 20 < solves < 720 // 3
+    # No reuse shortcut by default: every target (they all differ) is solved.
+    assert solves >= 700
 
 
 def test_rejects_an_unreachable_target_and_keeps_its_state() -> None:
@@ -86,10 +86,10 @@ def test_rejects_a_target_reachable_only_on_another_branch() -> None:
     assert IKReachability(seed=other)(pose)
 
 
-def test_reuses_a_verified_target_within_15_mm() -> None:
-    """Within 15 mm / 0.1 rad of the last verified target nothing is solved; further away it
-    is."""
-    check = IKReachability()
+def test_reuses_a_verified_target_within_15_mm_when_asked() -> None:
+    """With the shortcut on (15 mm / 0.1 rad), nothing is solved that close to the last
+    verified target; further away it is."""
+    check = IKReachability(reuse_m=0.015, reuse_rad=0.1)
     assert check(kin.HOME_POSE)
     q_home = check.joints
     assert check(_home_shifted(dx=0.01))

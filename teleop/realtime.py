@@ -1,0 +1,79 @@
+"""Real-time scheduling for the daemon's threads (Linux ``SCHED_FIFO``), when allowed.
+
+On a shared machine the servo threads and the event loop otherwise wait behind whatever else
+is runnable for a whole scheduler slice (milliseconds), which is what sets the tails of the
+control-loop latency and of the servo period. ur_rtde's own guidance for 500 Hz control is the
+same: run its threads with real-time priority.
+
+Every thread that takes the GIL gets the same priority (the event loop, both arm writers, the
+recorder); a normal-priority thread holding the GIL while preempted would otherwise make the
+real-time ones wait for it (priority inversion). The policy carries ``SCHED_RESET_ON_FORK`` so
+processes the daemon starts (the simulators of ``teleop demo``) run at normal priority.
+
+Without the permission (``CAP_SYS_NICE``, or ``ulimit -r`` / ``RLIMIT_RTPRIO``) or off Linux
+the call reports why and the daemon runs at normal priority. All our threads sleep between
+cycles, and the kernel's real-time throttling keeps 5 % of each core for everything else.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+from teleop.logs import get_logger
+
+log = get_logger("teleop.realtime")
+_warned = threading.Event()
+
+
+def set_thread_priority(priority: int) -> str | None:
+    """Give the calling thread ``SCHED_FIFO`` at ``priority`` (1..99); 0 does nothing.
+
+    Returns None on success (or for 0), else why it could not (logged once per process).
+    """
+    if priority == 0:
+        return None
+    if not 1 <= priority <= 99:
+        raise ValueError(f"real-time priority must be 0 (off) or 1..99, got {priority}")
+    setter = getattr(os, "sched_setscheduler", None)
+    fifo = getattr(os, "SCHED_FIFO", None)
+    if setter is None or fifo is None:
+        reason = "real-time scheduling is not available on this platform"
+    else:
+        policy = fifo | getattr(os, "SCHED_RESET_ON_FORK", 0)
+        try:
+            setter(0, policy, os.sched_param(priority))  # 0: the calling thread (Linux)
+            return None
+        except PermissionError:
+            reason = (
+                "no permission for real-time priority (needs CAP_SYS_NICE or an RLIMIT_RTPRIO "
+                "of at least the priority): running at normal priority"
+            )
+        except OSError as exc:
+            reason = f"could not set real-time priority: {exc}"
+    if not _warned.is_set():
+        _warned.set()
+        log.info("real-time priority not set", priority=priority, reason=reason)
+    return reason
+
+
+def reset_thread_priority() -> None:
+    """Put the calling thread back to normal scheduling (after `set_thread_priority`)."""
+    setter = getattr(os, "sched_setscheduler", None)
+    other = getattr(os, "SCHED_OTHER", None)
+    if setter is None or other is None:
+        return
+    try:
+        setter(0, other, os.sched_param(0))
+    except OSError as exc:  # pragma: no cover - lowering a priority is always allowed
+        log.warning("could not reset the thread's priority", error=str(exc))
+
+
+def thread_priority() -> tuple[str, int]:
+    """The calling thread's scheduling policy name and priority (for logs and tests)."""
+    getter = getattr(os, "sched_getscheduler", None)
+    if getter is None:
+        return ("unknown", 0)
+    policy = getter(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
+    names = {getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR") if hasattr(os, n)}
+    return (names.get(policy, str(policy)), os.sched_getparam(0).sched_priority)
