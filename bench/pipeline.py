@@ -120,6 +120,7 @@ RESPONSE_MS = 60.0
 CONTROLLER_HZ = 500.0
 RSS_SLOPE_MB_PER_MIN = 1.0
 RECORDING_COST_P99_MS = 0.1
+FAILED: dict[str, str] = {}  # scenario key -> why it failed (this run)
 THREAD_GROUPS = (
     "event loop",
     "arm writers",
@@ -1133,7 +1134,13 @@ def run_all(
             total = sc.warmup_s + sc.window_s + sc.hold_s + 2 * sc.probe_s
             progress(f"pipeline {sc.key}: {sc.motion} @{sc.rate_hz:g} Hz, ~{total:.0f} s")
             t0 = time.monotonic()
-            res = run_scenario(sc, hosts, workdir)
+            try:
+                res = run_scenario(sc, hosts, workdir)
+            except Exception as exc:  # one failed scenario must not cost the other rows
+                progress(f"  {sc.key} FAILED after {time.monotonic() - t0:.0f} s: {exc}")
+                _show_log_tail(workdir / "daemon.log")
+                FAILED[sc.key] = str(exc)
+                continue
             progress(f"  {sc.key} done in {time.monotonic() - t0:.0f} s: {_describe(res)}")
             results[sc.key] = res
     finally:
@@ -1142,9 +1149,29 @@ def run_all(
     return results
 
 
+def _show_log_tail(path: Path, lines: int = 15) -> None:
+    """The last safety transitions and warnings of a failed run's daemon log, to stderr."""
+    try:
+        text = path.read_text(encoding="utf-8").splitlines()
+    except OSError:
+        return
+    wanted = [ln for ln in text if '"safety transition"' in ln or '"level": "warning"' in ln]
+    for line in (wanted or text)[-lines:]:
+        progress(f"    | {line}")
+
+
+def _failure_rows() -> list[Row]:
+    return [
+        row(f"scenario {key} failed", reason, "", goal="(see stderr)")
+        | {"ok": False}  # a failed run is a miss, whatever it would have measured
+        for key, reason in FAILED.items()
+    ]
+
+
 def run(quick: bool) -> list[dict[str, object]]:
     """Rows ``{"name", "value", "unit", "goal", "ok"}`` (see the module docstring)."""
-    return rows_for(run_all(quick), quick)
+    FAILED.clear()
+    return rows_for(run_all(quick), quick) + _failure_rows()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1156,7 +1183,8 @@ def main(argv: list[str] | None = None) -> int:
     if "--only" in args:
         only = set(args[args.index("--only") + 1].split(","))
     keep = Path(args[args.index("--keep") + 1]) if "--keep" in args else None
-    rows = rows_for(run_all(quick, only, keep), quick)
+    FAILED.clear()
+    rows = rows_for(run_all(quick, only, keep), quick) + _failure_rows()
     for r in rows:
         mark = {True: "ok  ", False: "MISS", None: "    "}[r["ok"]]  # type: ignore[index]
         print(f"{mark} {r['name']:<58} {r['value']!s:>10} {r['unit']:<7} {r['goal']}")

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 from teleop.logs import get_logger
 
@@ -67,6 +69,34 @@ def reset_thread_priority() -> None:
         setter(0, other, os.sched_param(0))
     except OSError as exc:  # pragma: no cover - lowering a priority is always allowed
         log.warning("could not reset the thread's priority", error=str(exc))
+
+
+@contextmanager
+def normal_priority() -> Iterator[None]:
+    """Run the block at normal priority, then restore the calling thread's real-time policy.
+
+    For library calls that wait for a reply by spinning (ur_rtde's blocking commands:
+    constructors, ``setWatchdog``, ``servoStop``, ``triggerProtectiveStop``...): a spinning
+    ``SCHED_FIFO`` thread never yields its core, and two of them (a halt stops both arms at
+    once) took both cores from the threads and processes that must deliver the reply, until
+    the kernel's real-time throttling stepped in after 950 ms.
+    """
+    getter = getattr(os, "sched_getscheduler", None)
+    fifo = getattr(os, "SCHED_FIFO", None)
+    rr = getattr(os, "SCHED_RR", None)
+    reset = getattr(os, "SCHED_RESET_ON_FORK", 0)
+    policy = getter(0) if getter is not None else None
+    realtime = policy is not None and (policy & ~reset) in (fifo, rr)
+    if not realtime:
+        yield
+        return
+    assert policy is not None
+    param = os.sched_getparam(0)
+    os.sched_setscheduler(0, os.SCHED_OTHER | reset, os.sched_param(0))
+    try:
+        yield
+    finally:
+        os.sched_setscheduler(0, policy, param)
 
 
 def thread_priority() -> tuple[str, int]:

@@ -18,8 +18,22 @@ False while safety_mode is a stop mode          ProtectiveStopError
 any other False / RuntimeError                 ArmCommandError
 =============================================  ===========================
 
-Watchdog: ``connect()`` arms the controller-side RTDE watchdog (``setWatchdog``) at
-``watchdog_min_hz``; every ``servoL`` package updates the watched register, so
+Priority: when the daemon runs its threads at real-time priority (``teleop.realtime``), the
+calls that wait for the controller's reply -- connecting, ``setWatchdog``, ``servoStop``,
+``triggerProtectiveStop``, recovery, disconnecting -- run at normal priority for their duration
+(`teleop.realtime.normal_priority`): ur_rtde waits by spinning, and two spinning real-time
+writers (a halt stops both arms) starved everything else for 950 ms. ``servoL``, ``kickWatchdog``
+and the telemetry getters return at once and stay real-time, except the first command after
+a waiting one, which ur_rtde holds until the controller has finished the previous one (26 ms
+measured at real-time priority against 4.6 ms at normal).
+
+Watchdog: the first :meth:`servo` after each ``connect()`` (or ``recover()``) arms the
+controller-side RTDE watchdog (``setWatchdog``) at ``watchdog_min_hz``, and it stays armed while
+the arm holds or is halted. Not arming it in ``connect()`` keeps the other arm's start-up out of
+its window: ur_rtde's constructors hold the GIL while they talk to the controller, and with
+both arms connecting at once the first arm's kicks were seen to stall past 100 ms, so the
+controller stopped a program that had not moved yet. Every ``servoL`` package updates the
+watched register, so
 :meth:`kick_watchdog` only sends ``kickWatchdog`` when no servo command went out since the last
 kick. (Sending the kick right after a servoL in the same 2 ms cycle would overwrite the servo
 command id in ``input_int_register_0`` before the controller samples it, and the set-point
@@ -49,6 +63,7 @@ from teleop.errors import (
     RemoteControlError,
 )
 from teleop.frames import Pose
+from teleop.realtime import normal_priority
 
 log = logging.getLogger("teleop.arms.ur")
 
@@ -171,18 +186,27 @@ class URDriver:
         self._receive: Any = None
         self._connected = False
         self._servo_since_kick = False
+        self._watchdog_armed = False
+        # True after a command ur_rtde waits on: the next command may wait for it to finish.
+        self._settling = True
         self._last_timestamp = -1.0
         self._last_timestamp_change = 0.0
 
     # ------------------------------------------------------------------ link
     def connect(self) -> None:
-        """Open the control and receive links, upload the script, arm the watchdog.
+        """Open the control and receive links and upload the script (the first servo arms
+        the watchdog).
 
         The first call creates the ur_rtde objects; later calls (after :meth:`disconnect`)
         reuse them through ``reconnect()``. (Destroying a ur_rtde interface holds the GIL for
         ~0.5 s each, stalling the event loop, so the objects live as long as the driver:
         keep one URDriver per arm for the life of the process.)
         """
+        with normal_priority():  # waits for the controller (module doc: Priority)
+            self._connect_blocking()
+        self._settling = True
+
+    def _connect_blocking(self) -> None:
         if self._connected:
             return
         import rtde_control
@@ -222,12 +246,8 @@ class URDriver:
                 raise
         self._connected = True
         self._servo_since_kick = False
+        self._watchdog_armed = False
         self._reset_staleness()
-        try:
-            self._arm_watchdog()
-        except ArmError:
-            self.disconnect()
-            raise
         log.info("arm %s connected to %s", self.name, self.host)
 
     def _reconnect(self, interface: Any, what: str) -> None:
@@ -242,8 +262,12 @@ class URDriver:
 
     def _arm_watchdog(self) -> None:
         if self.watchdog_min_hz > 0.0:
-            if not self._call("setWatchdog", self._control.setWatchdog, self.watchdog_min_hz):
+            with normal_priority():  # waits for the reply (module doc: Priority)
+                ok = self._call("setWatchdog", self._control.setWatchdog, self.watchdog_min_hz)
+            self._settling = True
+            if not ok:
                 self._raise_refused("setWatchdog")
+        self._watchdog_armed = True
 
     def disconnect(self) -> None:
         """Stop the control script and close both interfaces. Idempotent; never raises.
@@ -252,6 +276,10 @@ class URDriver:
         ur_rtde's stopScript blocks for seconds (or until the link returns). Takes about 0.5 s
         (ur_rtde joins its threads with 500 ms sleeps; both interfaces close concurrently).
         """
+        with normal_priority():  # waits for the controller (module doc: Priority)
+            self._disconnect_blocking()
+
+    def _disconnect_blocking(self) -> None:
         if not self._connected:
             return
         self._connected = False
@@ -313,8 +341,7 @@ class URDriver:
                 self.name, f"{what} failed: the RTDE link to {self.host} is down"
             )
         try:
-            safety = int(receive.getSafetyMode())
-            runtime = int(receive.getRuntimeState())
+            safety, runtime = self._settled_modes(receive)
         except RuntimeError as exc:
             raise ArmConnectionError(
                 self.name, f"{what} failed and telemetry is gone: {exc}"
@@ -331,6 +358,24 @@ class URDriver:
             )
         raise ArmCommandError(self.name, f"{what} was refused by the controller")
 
+    def _settled_modes(self, receive: Any) -> tuple[int, int]:
+        """Safety mode and runtime state, read once the receive interface has caught up.
+
+        The control interface learns of a refusal first; the receive interface (125 Hz) may
+        still report the state before it. A protective stop stops the program too, so reading
+        too early would show "normal, not running" and the stop would be taken for a lost
+        link. Wait (at most ~3 packets) for two fresh packets before answering.
+        """
+        fresh_after = float(receive.getTimestamp()) + 1.5 / self.receive_frequency
+        deadline = time.monotonic() + 3.0 / self.receive_frequency + 0.005
+        while True:
+            fresh = float(receive.getTimestamp()) >= fresh_after  # read before the modes
+            safety = int(receive.getSafetyMode())
+            runtime = int(receive.getRuntimeState())
+            if safety in STOPPING_SAFETY_MODES or fresh or time.monotonic() >= deadline:
+                return safety, runtime
+            time.sleep(0.001)
+
     # ------------------------------------------------------------------ commands
     def servo(self, pose: Pose, dt: float) -> None:
         """Send one servoL set-point governing the next ``dt`` seconds."""
@@ -338,23 +383,39 @@ class URDriver:
         target = _as_pose(pose, self.name)
         if not (0.0 < dt <= 1.0):
             raise ArmCommandError(self.name, f"servo dt must be in (0, 1] s, got {dt}")
-        ok = self._call("servoL", control.servoL, target, 0.0, 0.0, dt, self.lookahead, self.gain)
+        if not self._watchdog_armed:
+            self._arm_watchdog()
+        if self._settling:
+            with normal_priority():  # may wait for the previous command (module doc: Priority)
+                ok = self._servo_l(control, target, dt)
+            self._settling = False
+        else:
+            ok = self._servo_l(control, target, dt)
         if not ok:
             self._raise_refused("servoL")
         self._servo_since_kick = True
+
+    def _servo_l(self, control: Any, target: list[float], dt: float) -> bool:
+        return bool(
+            self._call("servoL", control.servoL, target, 0.0, 0.0, dt, self.lookahead, self.gain)
+        )
 
     def servo_stop(self) -> None:
         """Leave servo mode and decelerate to rest.
 
         A no-op when the controller has already stopped the arm (safety stop or no program).
         """
+        with normal_priority():  # waits for the controller (module doc: Priority)
+            self._servo_stop_blocking()
+        self._settling = True
+
+    def _servo_stop_blocking(self) -> None:
         control, receive = self._require()
         ok = self._call("servoStop", control.servoStop, self.servo_stop_decel)
         if ok:
             return
         try:
-            safety = int(receive.getSafetyMode())
-            runtime = int(receive.getRuntimeState())
+            safety, runtime = self._settled_modes(receive)
         except RuntimeError as exc:
             raise ArmConnectionError(self.name, f"servoStop failed: {exc}") from exc
         if safety in STOPPING_SAFETY_MODES or runtime != RUNTIME_STATE_PLAYING:
@@ -363,6 +424,11 @@ class URDriver:
 
     def trigger_protective_stop(self) -> None:
         """Ask the controller for a protective stop."""
+        with normal_priority():  # waits for the controller (module doc: Priority)
+            self._trigger_protective_stop_blocking()
+        self._settling = True
+
+    def _trigger_protective_stop_blocking(self) -> None:
         control, receive = self._require()
         self._call("triggerProtectiveStop", control.triggerProtectiveStop)
         # ur_rtde returns False when the stop arrives before the "done" signal; what counts
@@ -383,11 +449,23 @@ class URDriver:
         if self._servo_since_kick:
             self._servo_since_kick = False
             return
-        if not self._call("kickWatchdog", control.kickWatchdog):
+        if self._settling:
+            with normal_priority():  # may wait for the previous command (module doc: Priority)
+                ok = self._call("kickWatchdog", control.kickWatchdog)
+            self._settling = False
+        else:
+            ok = self._call("kickWatchdog", control.kickWatchdog)
+        if not ok:
             self._raise_refused("kickWatchdog")
 
     def recover(self) -> None:
-        """Unlock a protective stop (dashboard), re-upload the script, re-arm the watchdog."""
+        """Unlock a protective stop (dashboard), re-upload the script; the next servo re-arms
+        the watchdog."""
+        with normal_priority():  # waits for the controller (module doc: Priority)
+            self._recover_blocking()
+        self._settling = True
+
+    def _recover_blocking(self) -> None:
         import dashboard_client
 
         control, receive = self._control, self._receive
@@ -425,8 +503,14 @@ class URDriver:
             if time.monotonic() > deadline:
                 self._raise_refused("reuploadScript (program did not start within 2 s)")
             time.sleep(0.002)
+        # The receive interface (125 Hz) reports the restart a few ms later; wait for it, so
+        # the telemetry the watchdog sees next already says "playing".
+        while int(receive.getRuntimeState()) != RUNTIME_STATE_PLAYING:
+            if time.monotonic() > deadline:
+                self._raise_refused("reuploadScript (telemetry did not report it running)")
+            time.sleep(0.002)
         self._reset_staleness()
-        self._arm_watchdog()
+        self._watchdog_armed = False  # armed again by the first servo after the recovery
         log.info("arm %s recovered", self.name)
 
     # ------------------------------------------------------------------ telemetry

@@ -123,3 +123,35 @@ def test_the_arm_writer_thread_runs_at_the_requested_priority() -> None:
 
     asyncio.run(scenario())
     assert seen == [("SCHED_FIFO", 9)]
+
+
+@linux_only
+def test_normal_priority_drops_and_restores_the_real_time_policy() -> None:
+    """Inside ``normal_priority`` a real-time thread runs as SCHED_OTHER; after it (also after
+    an exception) it is back at its priority. A normal thread is left alone."""
+    from teleop.realtime import normal_priority
+
+    def plain() -> tuple[tuple[str, int], tuple[str, int]]:
+        with normal_priority():
+            inside = thread_priority()
+        return inside, thread_priority()
+
+    assert _in_thread(plain) == (("SCHED_OTHER", 0), ("SCHED_OTHER", 0))
+    if not _permitted():
+        pytest.skip("no permission for real-time priority here")
+
+    def realtime() -> list[tuple[str, int]]:
+        seen: list[tuple[str, int]] = []
+        assert set_thread_priority(11) is None
+        try:
+            with normal_priority():
+                seen.append(thread_priority())
+            seen.append(thread_priority())
+            with pytest.raises(RuntimeError), normal_priority():
+                raise RuntimeError("a failing blocking call")
+            seen.append(thread_priority())
+        finally:
+            reset_thread_priority()
+        return seen
+
+    assert _in_thread(realtime) == [("SCHED_OTHER", 0), ("SCHED_FIFO", 11), ("SCHED_FIFO", 11)]
