@@ -30,7 +30,9 @@ Scenarios (durations of the measured window after a warm-up: full run, ``quick``
   - at 1000 Hz: RSS of this process after the warm-up and after 5 min (quick 20 s), and the
     garbage collector's pauses over the run.
 * ``120-norec``: the 120 Hz run again with recording off, right after ``120``: control-loop
-  latency and CPU with and without the recorder, side by side (the recording's cost).
+  latency and CPU with and without the recorder, side by side (the recording's cost); the
+  full run then repeats the recording-on run (``120-rec2``), so the cost is taken against the
+  mean of two on-runs and their difference shows the run-to-run noise.
 * ``ours``/``paper`` (``jabs``) and ``ours-sweep``/``paper-sweep`` (``sweep``): the same input
   at 60 Hz (the paper's Leap rate) with the shipped settings and with the paper's pipeline
   (5-sample moving average; set-points at 10 Hz). The toolkit (`load_session` + `analyze`)
@@ -53,9 +55,9 @@ toolkit's ``max_gap_s``), biasing the baseline's measured response.
 Filter lag/jitter and the calibration solve are the ``filters`` and ``calibration`` modules of
 the same ``python -m bench`` run.
 
-Run: ``python -m bench.pipeline [--quick] [--only KEY,...] [--keep DIR]`` with keys ``idle``,
-``60``, ``120``, ``120-norec``, ``1000``, ``ours``, ``paper``, ``ours-sweep``,
-``paper-sweep``.
+Run: ``python -m bench.pipeline [--quick] [--only KEY,...] [--keep DIR]
+[--realtime-priority N]`` with keys ``idle``, ``60``, ``120``, ``120-norec``, ``120-rec2`` (full
+run only), ``1000``, ``ours``, ``paper``, ``ours-sweep``, ``paper-sweep``.
 """
 
 from __future__ import annotations
@@ -121,6 +123,9 @@ CONTROLLER_HZ = 500.0
 RSS_SLOPE_MB_PER_MIN = 1.0
 RECORDING_COST_P99_MS = 0.1
 FAILED: dict[str, str] = {}  # scenario key -> why it failed (this run)
+# ``--realtime-priority N``: run the daemon with loop.realtime_priority = N instead of the
+# shipped default (A/B comparisons; 0 = normal scheduling).
+REALTIME_PRIORITY: int | None = None
 THREAD_GROUPS = (
     "event loop",
     "arm writers",
@@ -165,6 +170,7 @@ def scenarios(quick: bool) -> list[Scenario]:
         Scenario("60", 60.0, "sinusoid", 2.0, 20.0),
         Scenario("120", 120.0, "sinusoid", 2.0, 30.0, probe_s=10.0, cpu=True),
         Scenario("120-norec", 120.0, "sinusoid", 2.0, 30.0, cpu=True, recording=False),
+        Scenario("120-rec2", 120.0, "sinusoid", 2.0, 30.0, cpu=True),
         Scenario("1000", 1000.0, "sinusoid", 3.0, 20.0, hold_s=280.0, rss=True),
         Scenario("ours", 60.0, "jabs", 0.5, 26.0, analyze=True),
         Scenario("paper", 60.0, "jabs", 0.5, 26.0, paper=True, analyze=True),
@@ -266,6 +272,8 @@ def scenario_settings(sc: Scenario, url: str, hosts: Sequence[str], workdir: Pat
     data["recording"] = {"enabled": sc.recording, "directory": str(workdir)}
     data["control"] = {"socket": str(workdir / "control.sock")}
     data["mapping"]["calibration_dir"] = str(workdir / "calibration")
+    if REALTIME_PRIORITY is not None:
+        data["loop"]["realtime_priority"] = REALTIME_PRIORITY
     if sc.paper:
         data["mapping"]["filter"] = "moving_average"
         data["mapping"]["moving_average_window"] = 5
@@ -960,22 +968,43 @@ def rows_for(results: dict[str, RunResult], quick: bool) -> list[Row]:
 
 
 def _recording_rows(results: dict[str, RunResult]) -> list[Row]:
-    """Recording on ("120") against off ("120-norec"), same input, consecutive runs."""
+    """Recording on ("120", and in the full run again as "120-rec2") against off
+    ("120-norec"), same input, consecutive runs. With two recording-on runs the cost is
+    judged against their mean, and their difference is given as the run-to-run noise."""
     on, off = results.get("120"), results.get("120-norec")
     if on is None or off is None:
         return []
+    again = results.get("120-rec2")
     lat_on, lat_off = summarize(on.latency_ms), summarize(off.latency_ms)
-    return [
+    on_p99, on_p50 = lat_on.p99, lat_on.p50
+    rows = [
         row("control-loop latency p50 @120 Hz, recording off", lat_off.p50, "ms"),
         row("control-loop latency p99 @120 Hz, recording off", lat_off.p99, "ms"),
+    ]
+    if again is not None:
+        lat_again = summarize(again.latency_ms)
+        rows.append(
+            row("control-loop latency p99 @120 Hz, recording on (2nd run)", lat_again.p99, "ms")
+        )
+        rows.append(
+            row(
+                "  run-to-run noise: |p99 1st - 2nd| with recording on",
+                abs(lat_on.p99 - lat_again.p99),
+                "ms",
+            )
+        )
+        on_p99 = (lat_on.p99 + lat_again.p99) / 2.0
+        on_p50 = (lat_on.p50 + lat_again.p50) / 2.0
+    which = "mean of the on runs - off" if again is not None else "on - off"
+    rows += [
         row(
-            "recording's cost on latency p99 @120 Hz (on - off)",
-            lat_on.p99 - lat_off.p99,
+            f"recording's cost on latency p99 @120 Hz ({which})",
+            on_p99 - lat_off.p99,
             "ms",
             le=RECORDING_COST_P99_MS,
             goal=f"<= {RECORDING_COST_P99_MS:g} ms",
         ),
-        row("recording's cost on latency p50 @120 Hz (on - off)", lat_on.p50 - lat_off.p50, "ms"),
+        row(f"recording's cost on latency p50 @120 Hz ({which})", on_p50 - lat_off.p50, "ms"),
         row(
             "daemon CPU @120 Hz, recording off",
             off.cpu_percent,
@@ -983,8 +1012,14 @@ def _recording_rows(results: dict[str, RunResult]) -> list[Row]:
             goal=f"(on: {on.cpu_percent:.1f} %)",
             digits=2,
         ),
-        row("recorder: messages dropped @120 Hz", on.recorder_dropped, "", le=0),
+        row(
+            "recorder: messages dropped @120 Hz",
+            on.recorder_dropped + (again.recorder_dropped if again is not None else 0),
+            "",
+            le=0,
+        ),
     ]
+    return rows
 
 
 def _baseline_rows(results: dict[str, RunResult]) -> list[Row]:
@@ -1183,6 +1218,9 @@ def main(argv: list[str] | None = None) -> int:
     if "--only" in args:
         only = set(args[args.index("--only") + 1].split(","))
     keep = Path(args[args.index("--keep") + 1]) if "--keep" in args else None
+    global REALTIME_PRIORITY
+    if "--realtime-priority" in args:
+        REALTIME_PRIORITY = int(args[args.index("--realtime-priority") + 1])
     FAILED.clear()
     rows = rows_for(run_all(quick, only, keep), quick) + _failure_rows()
     for r in rows:
