@@ -173,19 +173,20 @@ def matrix_to_pose(matrix: FloatArray) -> Pose:
     )
 
 
-def _frames(q: FloatArray) -> list[FloatArray]:
-    """Base-to-joint-i transforms T_0..T_6 (T_0 = identity), each (4, 4).
+def _chain(q: Sequence[float] | FloatArray, every: bool) -> list[tuple[float, ...]]:
+    """The DH chain in plain floats: the top 3x4 rows (12 floats, row-major) of T_0..T_6 when
+    ``every``, else of T_6 alone.
 
-    Multiplied out in plain floats (one numpy array built at the end): several times faster
-    than six small numpy products, which matters at 500 Hz in the controller simulator.
+    Several times faster than six small numpy products, which matters at 500 Hz in the
+    controller simulator and in the closed-form IK's check of each solution.
     """
     # Running transform as rows r0, r1, r2 of a 3x4 matrix.
     r00, r01, r02, r03 = 1.0, 0.0, 0.0, 0.0
     r10, r11, r12, r13 = 0.0, 1.0, 0.0, 0.0
     r20, r21, r22, r23 = 0.0, 0.0, 1.0, 0.0
-    out = [
-        [r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23],
-    ]
+    out: list[tuple[float, ...]] = []
+    if every:
+        out.append((r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23))
     for i in range(6):
         ct = math.cos(q[i])
         st = math.sin(q[i])
@@ -215,9 +216,18 @@ def _frames(q: FloatArray) -> list[FloatArray]:
         r00, r01, r02, r03 = n00, n01, n02, n03
         r10, r11, r12, r13 = n10, n11, n12, n13
         r20, r21, r22, r23 = n20, n21, n22, n23
-        out.append([r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23])
+        if every:
+            out.append((r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23))
+    if not every:
+        out.append((r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23))
+    return out
+
+
+def _frames(q: FloatArray) -> list[FloatArray]:
+    """Base-to-joint-i transforms T_0..T_6 (T_0 = identity), each (4, 4) (one numpy array
+    built at the end from `_chain`)."""
     stacked = np.zeros((7, 4, 4))
-    stacked[:, :3, :] = np.array(out).reshape(7, 3, 4)
+    stacked[:, :3, :] = np.array(_chain(q, every=True)).reshape(7, 3, 4)
     stacked[:, 3, 3] = 1.0
     return list(stacked)
 
@@ -448,39 +458,7 @@ def _rotation(rx: float, ry: float, rz: float) -> tuple[float, ...]:
 
 def _flange(q: Sequence[float]) -> tuple[float, ...]:
     """The DH forward model as :func:`forward_matrix`, top 3x4 rows as 12 floats, no numpy."""
-    r00, r01, r02, r03 = 1.0, 0.0, 0.0, 0.0
-    r10, r11, r12, r13 = 0.0, 1.0, 0.0, 0.0
-    r20, r21, r22, r23 = 0.0, 0.0, 1.0, 0.0
-    for i in range(6):
-        ct = math.cos(q[i])
-        st = math.sin(q[i])
-        ca = _CA[i]
-        sa = _SA[i]
-        a = DH_A[i]
-        d = DH_D[i]
-        s01 = -st * ca
-        s02 = st * sa
-        s11 = ct * ca
-        s12 = -ct * sa
-        r00, r01, r02, r03 = (
-            r00 * ct + r01 * st,
-            r00 * s01 + r01 * s11 + r02 * sa,
-            r00 * s02 + r01 * s12 + r02 * ca,
-            (r00 * ct + r01 * st) * a + r02 * d + r03,
-        )
-        r10, r11, r12, r13 = (
-            r10 * ct + r11 * st,
-            r10 * s01 + r11 * s11 + r12 * sa,
-            r10 * s02 + r11 * s12 + r12 * ca,
-            (r10 * ct + r11 * st) * a + r12 * d + r13,
-        )
-        r20, r21, r22, r23 = (
-            r20 * ct + r21 * st,
-            r20 * s01 + r21 * s11 + r22 * sa,
-            r20 * s02 + r21 * s12 + r22 * ca,
-            (r20 * ct + r21 * st) * a + r22 * d + r23,
-        )
-    return (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23)
+    return _chain(q, every=False)[0]
 
 
 def _reproduces(q: Sequence[float], rot: tuple[float, ...], p: Sequence[float]) -> bool:
