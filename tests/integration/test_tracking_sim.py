@@ -14,6 +14,7 @@ from collections.abc import Coroutine
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed
@@ -62,7 +63,11 @@ def test_rate_is_accurate_and_does_not_drift(tmp_path: Path) -> None:
     _run(scenario())
     lines = [json.loads(line) for line in record.read_text().splitlines()]
     sent = [line["sent_ns"] for line in lines[:361]]
-    rate = 360 / ((sent[-1] - sent[0]) / 1e9)
+    # The rate from a least-squares fit of send time against frame number, so one frame sent
+    # late by a busy machine (the first or the last) does not count as a rate error; drift
+    # would tilt the whole fit.
+    slope_ns = float(np.polyfit(np.arange(len(sent)), np.array(sent, dtype=float), 1)[0])
+    rate = 1e9 / slope_ns
     assert abs(rate - 120.0) < 1.2, rate
     steps = [b["timestamp"] - a["timestamp"] for a, b in zip(frames, frames[1:], strict=False)]
     assert abs(sum(steps) / len(steps) - 8333.3) < 10 and min(steps) >= 8332
