@@ -42,12 +42,13 @@ would be lost.)
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
-from typing import Any, Literal
+from collections.abc import Callable, Sequence
+from typing import Any, Concatenate, Literal, ParamSpec, TypeVar
 
 from teleop.arms.base import (
     RUNTIME_STATE_PLAYING,
@@ -66,6 +67,8 @@ from teleop.frames import Pose
 from teleop.realtime import normal_priority
 
 log = logging.getLogger("teleop.arms.ur")
+P = ParamSpec("P")
+R = TypeVar("R")
 
 # What the receive interface streams: only what read_telemetry needs.
 TELEMETRY_VARIABLES = [
@@ -93,6 +96,23 @@ def _as_pose(pose: Sequence[float], arm: str) -> list[float]:
         if not isinstance(value, (int, float)) or not math.isfinite(value):
             raise ArmCommandError(arm, f"servo pose must be finite numbers, got {values}")
     return [float(v) for v in values]
+
+
+def _waits_for_reply(
+    method: Callable[Concatenate[URDriver, P], R],
+) -> Callable[Concatenate[URDriver, P], R]:
+    """For URDriver methods that wait for the controller (module doc: Priority): run them at
+    normal priority, and mark the next command as one that may wait too."""
+
+    @functools.wraps(method)
+    def run(driver: URDriver, /, *args: P.args, **kwargs: P.kwargs) -> R:
+        try:
+            with normal_priority():
+                return method(driver, *args, **kwargs)
+        finally:
+            driver._settling = True
+
+    return run
 
 
 def classify_runtime_error(arm: str, host: str, exc: BaseException) -> ArmError:
@@ -193,6 +213,7 @@ class URDriver:
         self._last_timestamp_change = 0.0
 
     # ------------------------------------------------------------------ link
+    @_waits_for_reply
     def connect(self) -> None:
         """Open the control and receive links and upload the script (the first servo arms
         the watchdog).
@@ -202,11 +223,6 @@ class URDriver:
         ~0.5 s each, stalling the event loop, so the objects live as long as the driver:
         keep one URDriver per arm for the life of the process.)
         """
-        with normal_priority():  # waits for the controller (module doc: Priority)
-            self._connect_blocking()
-        self._settling = True
-
-    def _connect_blocking(self) -> None:
         if self._connected:
             return
         import rtde_control
@@ -260,15 +276,14 @@ class URDriver:
                 self.name, f"cannot reach the controller at {self.host} ({what} reconnect failed)"
             )
 
+    @_waits_for_reply
     def _arm_watchdog(self) -> None:
         if self.watchdog_min_hz > 0.0:
-            with normal_priority():  # waits for the reply (module doc: Priority)
-                ok = self._call("setWatchdog", self._control.setWatchdog, self.watchdog_min_hz)
-            self._settling = True
-            if not ok:
+            if not self._call("setWatchdog", self._control.setWatchdog, self.watchdog_min_hz):
                 self._raise_refused("setWatchdog")
         self._watchdog_armed = True
 
+    @_waits_for_reply
     def disconnect(self) -> None:
         """Stop the control script and close both interfaces. Idempotent; never raises.
 
@@ -276,10 +291,6 @@ class URDriver:
         ur_rtde's stopScript blocks for seconds (or until the link returns). Takes about 0.5 s
         (ur_rtde joins its threads with 500 ms sleeps; both interfaces close concurrently).
         """
-        with normal_priority():  # waits for the controller (module doc: Priority)
-            self._disconnect_blocking()
-
-    def _disconnect_blocking(self) -> None:
         if not self._connected:
             return
         self._connected = False
@@ -326,6 +337,16 @@ class URDriver:
         if not control.isConnected():
             raise ArmConnectionError(self.name, f"RTDE control link to {self.host} lost")
         return control, receive
+
+    def _send(self, what: str, method: Any, *args: Any) -> bool:
+        """A command ur_rtde sends at once (servoL, kickWatchdog), unless a waiting command
+        came just before: then it waits for that one too, so it runs at normal priority."""
+        if not self._settling:
+            return bool(self._call(what, method, *args))
+        with normal_priority():
+            ok = bool(self._call(what, method, *args))
+        self._settling = False
+        return ok
 
     def _call(self, what: str, method: Any, *args: Any) -> Any:
         try:
@@ -385,31 +406,17 @@ class URDriver:
             raise ArmCommandError(self.name, f"servo dt must be in (0, 1] s, got {dt}")
         if not self._watchdog_armed:
             self._arm_watchdog()
-        if self._settling:
-            with normal_priority():  # may wait for the previous command (module doc: Priority)
-                ok = self._servo_l(control, target, dt)
-            self._settling = False
-        else:
-            ok = self._servo_l(control, target, dt)
+        ok = self._send("servoL", control.servoL, target, 0.0, 0.0, dt, self.lookahead, self.gain)
         if not ok:
             self._raise_refused("servoL")
         self._servo_since_kick = True
 
-    def _servo_l(self, control: Any, target: list[float], dt: float) -> bool:
-        return bool(
-            self._call("servoL", control.servoL, target, 0.0, 0.0, dt, self.lookahead, self.gain)
-        )
-
+    @_waits_for_reply
     def servo_stop(self) -> None:
         """Leave servo mode and decelerate to rest.
 
         A no-op when the controller has already stopped the arm (safety stop or no program).
         """
-        with normal_priority():  # waits for the controller (module doc: Priority)
-            self._servo_stop_blocking()
-        self._settling = True
-
-    def _servo_stop_blocking(self) -> None:
         control, receive = self._require()
         ok = self._call("servoStop", control.servoStop, self.servo_stop_decel)
         if ok:
@@ -422,13 +429,9 @@ class URDriver:
             return  # already at rest: the controller stopped it
         self._raise_refused("servoStop")
 
+    @_waits_for_reply
     def trigger_protective_stop(self) -> None:
         """Ask the controller for a protective stop."""
-        with normal_priority():  # waits for the controller (module doc: Priority)
-            self._trigger_protective_stop_blocking()
-        self._settling = True
-
-    def _trigger_protective_stop_blocking(self) -> None:
         control, receive = self._require()
         self._call("triggerProtectiveStop", control.triggerProtectiveStop)
         # ur_rtde returns False when the stop arrives before the "done" signal; what counts
@@ -449,23 +452,13 @@ class URDriver:
         if self._servo_since_kick:
             self._servo_since_kick = False
             return
-        if self._settling:
-            with normal_priority():  # may wait for the previous command (module doc: Priority)
-                ok = self._call("kickWatchdog", control.kickWatchdog)
-            self._settling = False
-        else:
-            ok = self._call("kickWatchdog", control.kickWatchdog)
-        if not ok:
+        if not self._send("kickWatchdog", control.kickWatchdog):
             self._raise_refused("kickWatchdog")
 
+    @_waits_for_reply
     def recover(self) -> None:
         """Unlock a protective stop (dashboard), re-upload the script; the next servo re-arms
         the watchdog."""
-        with normal_priority():  # waits for the controller (module doc: Priority)
-            self._recover_blocking()
-        self._settling = True
-
-    def _recover_blocking(self) -> None:
         import dashboard_client
 
         control, receive = self._control, self._receive
