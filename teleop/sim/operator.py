@@ -21,10 +21,11 @@ rather than a formula:
 * optionally (``double_pinch=True``), a double pinch (pinchStrength up through 1.0 twice in
   0.7 s) each time the palm has settled at a new place, for ``--trigger pinch``.
 
-The server sends the legacy service's header first (``{"serviceVersion": ..., "version": N}``,
-for ``/vN.json``, 1 <= N <= 6, or ``/`` = v1), one device event, then frames at ``rate_hz``
-(100 Hz) scheduled on absolute times; frames carry one hand per configured arm (the left hand
-for the left arm), ids stable. Built on :func:`teleop.sim.motions.frame_json`.
+The serving is :class:`teleop.sim.tracking.TrackingSimulator`'s, legacy style: the header
+(``{"serviceVersion": ..., "version": N}``, for ``/vN.json``, 1 <= N <= 6, or ``/`` = v1), one
+device event, then frames at ``rate_hz`` (100 Hz) scheduled on absolute times; frames carry one
+hand per configured arm (the left hand for the left arm), ids stable, and are numbered from 1
+over the frames sent. Built on :func:`teleop.sim.motions.frame_json`.
 
 Use it from Python (``async with MarkerOperator(...)``) or as a process:
 ``python -m teleop.sim.operator --arm left=127.0.0.1 --arm right=127.0.0.2 --port 6437``
@@ -35,11 +36,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import json
 import math
 import random
-import re
 import signal
 import sys
 import time
@@ -50,14 +49,12 @@ from typing import Any, Final
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from websockets.asyncio.server import Server, ServerConnection, broadcast, serve
-from websockets.exceptions import ConnectionClosed
-from websockets.frames import CloseCode
 
 from teleop import kinematics
 from teleop.calibration import AXIS_PERMUTATION, MM_TO_M, Similarity
 from teleop.frames import ARM_NAMES, ArmName, Vec3
 from teleop.sim.motions import EmittedHand, HandState, PalmJitter, frame_json
+from teleop.sim.tracking import TrackingSimulator
 
 __all__ = [
     "DEFAULT_PALM_HOME_MM",
@@ -76,9 +73,6 @@ DEFAULT_PALM_HOME_MM: Final[dict[ArmName, Vec3]] = {
 }
 """Where each palm is when its arm's TCP is at the home pose (leap frame, mm)."""
 FloatArray = NDArray[np.float64]
-_SERVICE_VERSION: Final = "2.3.1+33747"
-_DEVICE_ID: Final = "LP95597022824"
-_VERSION_PATH: Final = re.compile(r"^/v(\d+)\.json$")
 _PALM_DOWN: Final[Vec3] = (0.0, -1.0, 0.0)
 _FINGERS_AWAY: Final[Vec3] = (0.0, 0.0, -1.0)
 
@@ -327,12 +321,13 @@ class _ArmState:
     since: float = 0.0
 
 
-class MarkerOperator:
+class MarkerOperator(TrackingSimulator):
     """The simulated operator as a tracking-service WebSocket server (module docstring).
 
     ``arm_hosts``: ``{arm: controller address}`` of the arms whose TCPs the palms follow;
     ``truth``: ``{arm: Similarity}`` (see :func:`make_truth`) for each of them. ``port=0``
-    picks an ephemeral port (read :attr:`port` after :meth:`start`).
+    picks an ephemeral port (read :attr:`port` after :meth:`start`). Serving (paths, header,
+    clients, broadcast) is the base class's; this class only produces the frames.
     """
 
     def __init__(
@@ -362,9 +357,8 @@ class MarkerOperator:
             raise ValueError(f"rate_hz must be in [1, 1000], got {rate_hz}")
         if not 0.0 <= confidence <= 1.0:
             raise ValueError(f"confidence must be in [0, 1], got {confidence}")
-        self.host = host
-        self._port = port
-        self.rate_hz = rate_hz
+        super().__init__(host, port, rate_hz=rate_hz, header_style="legacy", first_frame_id=1)
+        self._frame_rate_hz = rate_hz  # the base's rate_hz is Optional; this one is not
         self.confidence = confidence
         self.rtde_frequency = rtde_frequency
         self.noise = noise if noise is not None else OperatorNoise()
@@ -381,29 +375,8 @@ class MarkerOperator:
                 noise=_Noise(self.noise, random.Random(rng.getrandbits(64))),
                 pinch=PinchScript() if double_pinch else None,
             )
-        self.frames_sent = 0
-        self.connections_total = 0
-        self._clients: list[ServerConnection] = []
-        self._server: Server | None = None
-        self._producer: asyncio.Task[None] | None = None
-        self._epoch_ns = 0
 
     # ------------------------------------------------------------------ lifecycle
-
-    @property
-    def port(self) -> int:
-        """The listening port (the ephemeral one once started with ``port=0``)."""
-        return self._port
-
-    @property
-    def url(self) -> str:
-        """The v6 URL for ``settings.tracking.url``."""
-        return f"ws://{self.host}:{self._port}/v6.json"
-
-    @property
-    def clients(self) -> int:
-        """Connected clients that received their header."""
-        return len(self._clients)
 
     def palm(self, arm: ArmName) -> Vec3 | None:
         """The noise-free palm position now (mm), ``None`` before the first frame."""
@@ -418,18 +391,16 @@ class MarkerOperator:
         """Connect to every arm's RTDE (raises ConnectionError), listen, start the frames."""
         if self._server is not None:
             raise RuntimeError("operator already started")
-        for state in self._arms.values():
-            state.receive = await asyncio.to_thread(self._connect, state)
-            state.tcp = self._read_tcp(state)
-            if state.tcp is None:
-                await self._disconnect_all()
-                raise ConnectionError(f"operator: no TCP pose from {state.arm} at {state.host}")
-        self._epoch_ns = time.monotonic_ns()
-        self._server = await serve(
-            self._handle, self.host, self._port, compression=None, max_size=4096, ping_interval=None
-        )
-        self._port = self._server.sockets[0].getsockname()[1]
-        self._producer = asyncio.create_task(self._produce(), name="marker-operator")
+        try:
+            for state in self._arms.values():
+                state.receive = await asyncio.to_thread(self._connect, state)
+                state.tcp = self._read_tcp(state)
+                if state.tcp is None:
+                    raise ConnectionError(f"operator: no TCP pose from {state.arm} at {state.host}")
+            await super().start()
+        except BaseException:
+            await self._disconnect_all()  # also when the port cannot be bound
+            raise
 
     def _connect(self, state: _ArmState) -> Any:
         import rtde_receive
@@ -445,15 +416,7 @@ class MarkerOperator:
 
     async def stop(self) -> None:
         """Stop the frames, close every connection (1001), disconnect from the arms."""
-        if self._producer is not None:
-            self._producer.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._producer
-            self._producer = None
-        if self._server is not None:
-            self._server.close()
-            await self._server.wait_closed()
-            self._server = None
+        await super().stop()
         await self._disconnect_all()
 
     async def _disconnect_all(self) -> None:
@@ -466,41 +429,6 @@ class MarkerOperator:
         await asyncio.gather(
             *(asyncio.to_thread(r.disconnect) for r in receivers), return_exceptions=True
         )
-
-    async def __aenter__(self) -> MarkerOperator:
-        await self.start()
-        return self
-
-    async def __aexit__(self, *exc_info: object) -> None:
-        await self.stop()
-
-    # ------------------------------------------------------------------ connections
-
-    async def _handle(self, conn: ServerConnection) -> None:
-        request = conn.request
-        path = (request.path if request is not None else "").split("?", 1)[0]
-        match = _VERSION_PATH.match(path)
-        version = 1 if path == "/" else int(match.group(1)) if match else 0
-        if not 1 <= version <= 6:
-            await conn.close(CloseCode.GOING_AWAY, "unsupported protocol version")
-            return
-        header = {"serviceVersion": _SERVICE_VERSION, "version": version}
-        state = {"attached": True, "id": _DEVICE_ID, "streaming": True, "type": "Peripheral"}
-        event = {"event": {"type": "deviceEvent", "state": state}}
-        try:
-            await conn.send(json.dumps(header, separators=(",", ":")))
-            await conn.send(json.dumps(event, separators=(",", ":")))
-        except ConnectionClosed:
-            return
-        self.connections_total += 1
-        self._clients.append(conn)
-        try:
-            async for _ in conn:
-                pass  # client messages are never answered
-        except ConnectionClosed:
-            pass
-        finally:
-            self._clients.remove(conn)
 
     # ------------------------------------------------------------------ frames
 
@@ -544,30 +472,21 @@ class MarkerOperator:
         return EmittedHand(state.hand_id, state.arm, hand, now - state.since)
 
     async def _produce(self) -> None:
-        period_ns = round(1e9 / self.rate_hz)
+        # Unlike the base, time starts at start(), not at the first client: the palms follow
+        # the tools (and pinch) whether or not anyone is watching.
         start_ns = time.monotonic_ns()
         for state in self._arms.values():
             state.since = 0.0
-        frame_id = 1
-        tick = 0
-        while True:
-            due = start_ns + tick * period_ns
-            delay = (due - time.monotonic_ns()) / 1e9
-            if delay > 0:
-                await asyncio.sleep(delay)
-            behind = time.monotonic_ns() - due
-            if behind > 5 * period_ns:
-                tick += behind // period_ns
-                due = start_ns + tick * period_ns
-            tick += 1
+        rate = self._frame_rate_hz
+        frame_id = self.first_frame_id
+        async for due in self._ticks(start_ns, rate):
             now = (due - start_ns) / 1e9
             hands = [h for h in (self._hand(s, now) for s in self._arms.values()) if h is not None]
             if not self._clients:
-                continue
-            service_s = (due - self._epoch_ns) / 1e9 + 1000.0
-            frame = frame_json(service_s, frame_id, hands, "legacy", frame_rate=self.rate_hz)
-            broadcast(list(self._clients), json.dumps(frame, separators=(",", ":")), text=True)
-            self.frames_sent += 1
+                continue  # ids count the frames sent
+            timestamp = self._service_us(due)
+            frame = frame_json(timestamp / 1e6, frame_id, hands, "legacy", frame_rate=rate)
+            self._emit(json.dumps(frame, separators=(",", ":")), frame_id, now, timestamp, None)
             frame_id += 1
 
 

@@ -42,9 +42,9 @@ import re
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import AsyncIterator, Sequence
 from pathlib import Path
-from typing import IO, Any, Final, Literal
+from typing import IO, Any, Final, Literal, Self
 
 from websockets.asyncio.server import Server, ServerConnection, broadcast, serve
 from websockets.exceptions import ConnectionClosed
@@ -127,6 +127,11 @@ class TrackingSimulator:
     a replay. ``port=0`` picks an ephemeral port (read :attr:`port` after :meth:`start`).
     ``header_version`` forces the version the header reports (tests); ``drop_prob`` is the
     probability of a silently dropped frame (motions only).
+
+    Other frame sources (e.g. :class:`teleop.sim.operator.MarkerOperator`) subclass it and
+    override :meth:`_produce`, sending each frame with :meth:`_emit` (paced by :meth:`_ticks`
+    if they like), so path negotiation, the greeting, the client list, broadcast and recording
+    stay in one place.
     """
 
     def __init__(
@@ -236,7 +241,7 @@ class TrackingSimulator:
             self._record_file.close()
             self._record_file = None
 
-    async def __aenter__(self) -> TrackingSimulator:
+    async def __aenter__(self) -> Self:
         await self.start()
         return self
 
@@ -359,7 +364,27 @@ class TrackingSimulator:
         if delay > 0:
             await asyncio.sleep(delay)
 
+    async def _ticks(self, start_ns: int, rate_hz: float) -> AsyncIterator[int]:
+        """Yield due times ``start_ns + k / rate_hz`` (ns), each once it is due.
+
+        Absolute times, so the rate does not drift; more than 5 ticks and 20 ms behind, the
+        missed ticks are skipped (as a real sensor skips them) rather than sent in a burst.
+        """
+        period_ns = round(1e9 / rate_hz)
+        tick = 0
+        while True:
+            due = start_ns + tick * period_ns
+            await self._sleep_until(due)
+            behind = time.monotonic_ns() - due
+            if behind > max(_MAX_BEHIND_TICKS * period_ns, _MAX_BEHIND_NS):
+                tick += behind // period_ns
+                due = start_ns + tick * period_ns
+            tick += 1
+            yield due
+
     async def _produce(self) -> None:
+        """The frame producer (a task from :meth:`start` to :meth:`stop`); the override point
+        for other frame sources (class docstring). Motion time starts at the first client."""
         await self._first_client.wait()
         start_ns = time.monotonic_ns()
         if self._replay is not None:
@@ -370,18 +395,9 @@ class TrackingSimulator:
 
     async def _produce_motion(self, start_ns: int, player: MotionPlayer) -> None:
         rate = self.rate_hz if self.rate_hz is not None else DEFAULT_RATE_HZ
-        period_ns = round(1e9 / rate)
         style = self.header_style
         frame_id = self.first_frame_id
-        tick = 0
-        while True:
-            due = start_ns + tick * period_ns
-            await self._sleep_until(due)
-            behind = time.monotonic_ns() - due
-            if behind > max(_MAX_BEHIND_TICKS * period_ns, _MAX_BEHIND_NS):
-                tick += behind // period_ns
-                due = start_ns + tick * period_ns
-            tick += 1
+        async for due in self._ticks(start_ns, rate):
             t = (due - start_ns) / 1e9
             if player.finished(t):
                 self.finished.set()

@@ -340,3 +340,39 @@ def test_cli_duration_exits_by_itself() -> None:
             proc.communicate()
     assert proc.returncode == 0, err
     assert '"event":"stopped"' in out
+
+
+class _CountingSimulator(TrackingSimulator):
+    """A custom frame source: overrides only ``_produce``, sends through ``_emit``."""
+
+    async def _produce(self) -> None:
+        start_ns = time.monotonic_ns()
+        frame_id = self.first_frame_id
+        async for due in self._ticks(start_ns, 200.0):
+            if self._clients:
+                text = json.dumps({"id": frame_id, "custom": True})
+                self._emit(text, frame_id, (due - start_ns) / 1e9, self._service_us(due), None)
+                frame_id += 1
+
+
+def test_a_custom_producer_streams_through_the_normal_greeting() -> None:
+    """A subclass's own ``_produce`` gets the base's path check, header, device event and
+    broadcast: the frames it emits follow the greeting, ids as it numbers them."""
+
+    async def scenario() -> None:
+        async with _CountingSimulator(port=0, first_frame_id=7) as sim:
+            assert isinstance(sim, _CountingSimulator)
+            async with _connect(sim.url) as ws:
+                header, event = await _greeting(ws)
+                assert header == {"serviceVersion": "2.3.1+33747", "version": 6}
+                assert event["event"]["type"] == "deviceEvent"
+                frames = await _frames(ws, 5)
+            assert [f["id"] for f in frames] == list(range(7, 12))
+            assert all(f["custom"] for f in frames)
+            assert sim.connections_total == 1 and sim.frames_sent >= 5
+            async with _connect(f"ws://127.0.0.1:{sim.port}/v9.json") as ws:
+                with pytest.raises(ConnectionClosed) as info:
+                    await ws.recv()
+                assert info.value.rcvd is not None and info.value.rcvd.code == 1001
+
+    _run(scenario())
