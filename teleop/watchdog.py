@@ -518,6 +518,10 @@ class Watchdog:
             return "tracking link lost"
         if not self._link_up[arm]:
             return f"{arm} arm link down"
+        if not all(self._link_up.values()):
+            # The other arm never connected (a lost link would have halted both): a bimanual
+            # task does not start on one arm, whatever that arm's controller reported before.
+            return "waiting for both arms"
         if any(self._last_valid[a] is None for a in ARM_NAMES):
             return "waiting for both hands"
         watched = ARM_NAMES if p.freeze_scope == "both" else (arm,)

@@ -763,6 +763,23 @@ TestWatchdogMachine = WatchdogMachine.TestCase
 TestWatchdogMachine.settings = settings(max_examples=200, stateful_step_count=50, deadline=None)
 
 
+def test_no_arm_runs_while_the_other_has_never_connected() -> None:
+    """An arm whose link never came up keeps the other in FREEZE, even if telemetry from it was
+    seen (found by the state machine: link down, then a safety report, let the other run)."""
+    wd = Watchdog()
+    wd.on_frame(BOTH, 0.0)
+    wd.on_arm_link("left", False, 0.01)
+    wd.on_robot_safety("left", SAFETY_MODE_NORMAL, 0.02)
+    wd.on_robot_safety("right", SAFETY_MODE_NORMAL, 0.03)
+    wd.on_frame(BOTH, 0.04)
+    assert states(wd) == (FREEZE, FREEZE)
+    assert wd.cause("right") == "waiting for both arms"
+    assert wd.cause("left") == "left arm link down"
+    out = wd.on_arm_link("left", True, 0.05)
+    assert states(wd) == (RUN, RUN)
+    assert {m[0] for m in moves(out)} == {"left", "right"}
+
+
 def test_arm_that_never_connected_freezes_instead_of_halting() -> None:
     """Failing to connect at start is not a lost link: both arms wait in FREEZE, no halt latch."""
     wd = Watchdog()
