@@ -453,6 +453,23 @@ def paired_differences(
     return common, vb[ib[cb]] - va[ia[ca]]
 
 
+def _peak_lag(
+    corr: FloatArray, lags: NDArray[np.int_], dt_s: float
+) -> tuple[float | None, float | None]:
+    """The lag (s) of the highest correlation, refined by a parabola through the peak and its
+    neighbours, and that correlation; (None, None) when nothing is finite."""
+    if not np.any(np.isfinite(corr)):
+        return None, None
+    j = int(np.nanargmax(corr))
+    shift = 0.0
+    if 0 < j < corr.size - 1 and np.all(np.isfinite(corr[j - 1 : j + 2])):
+        y0, y1, y2 = corr[j - 1], corr[j], corr[j + 1]
+        d2 = y0 - 2.0 * y1 + y2
+        if d2 < 0:
+            shift = 0.5 * (y0 - y2) / d2
+    return float((lags[j] + shift) * dt_s), float(corr[j])
+
+
 def xcorr_lag(
     t_a: ArrayLike,
     sig_a: ArrayLike,
@@ -499,16 +516,7 @@ def xcorr_lag(
             x, y = ga[-k:], gb[: n + k]
         den = math.sqrt(float(np.dot(x, x)) * float(np.dot(y, y)))
         corr[j] = float(np.dot(x, y)) / den if den > 0 else np.nan
-    if not np.any(np.isfinite(corr)):
-        return None, None
-    j = int(np.nanargmax(corr))
-    shift = 0.0
-    if 0 < j < corr.size - 1 and np.all(np.isfinite(corr[j - 1 : j + 2])):
-        y0, y1, y2 = corr[j - 1], corr[j], corr[j + 1]
-        den = y0 - 2.0 * y1 + y2
-        if den < 0:
-            shift = 0.5 * (y0 - y2) / den
-    return float((lags[j] + shift) * dt_s), float(corr[j])
+    return _peak_lag(corr, lags, dt_s)
 
 
 def _moving_mean(x: FloatArray, half: int) -> FloatArray:
@@ -599,16 +607,7 @@ def trajectory_lag(
     nuclear = np.linalg.svd(cov, compute_uv=False).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = np.where(den > 0, nuclear / den, np.nan)
-    if not np.any(np.isfinite(corr)):
-        return None, None
-    j = int(np.nanargmax(corr))
-    shift = 0.0
-    if 0 < j < corr.size - 1 and np.all(np.isfinite(corr[j - 1 : j + 2])):
-        y0, y1, y2 = corr[j - 1], corr[j], corr[j + 1]
-        d2 = y0 - 2.0 * y1 + y2
-        if d2 < 0:
-            shift = 0.5 * (y0 - y2) / d2
-    return float((lags[j] + shift) * dt_s), float(corr[j])
+    return _peak_lag(corr, lags, dt_s)
 
 
 # --------------------------------------------------------------------------------------------
