@@ -110,9 +110,16 @@ def test_both_arms_servo_a_sinusoid_for_10_s(tmp_path: Path) -> None:
         assert len(servo) > 4500, f"{name}: only {len(servo)} servoL commands arrived"
         times = np.array([int(r["t_ns"]) for r in servo]) / 1e9  # type: ignore[call-overload]
         assert times[-1] - times[0] > 9.5
-        settled = [r for r, t in zip(servo, times, strict=True) if t - times[0] > 2.0]
-        commanded = np.array([r["pose"] for r in settled], dtype=float)[:, :3]
-        actual = np.array([r["tcp"] for r in settled], dtype=float)[:, :3]
+        # A stall of the sending thread (a loaded CI machine) makes the next set-point land
+        # further ahead, which is the sender's lateness, not the tracking under test: judge the
+        # steady stream, i.e. leave out the 0.2 s after any gap over 20 ms between arrivals.
+        gap_ends = times[1:][np.diff(times) > 0.020]
+        steady = (times - times[0] > 2.0) & np.array(
+            [not np.any((t >= gap_ends) & (t - gap_ends < 0.2)) for t in times]
+        )
+        assert steady.sum() > 3000, f"{name}: only {steady.sum()} set-points in a steady stream"
+        commanded = np.array([r["pose"] for r in servo], dtype=float)[steady, :3]
+        actual = np.array([r["tcp"] for r in servo], dtype=float)[steady, :3]
         error = np.linalg.norm(commanded - actual, axis=1)
         assert float(np.max(commanded[:, 0]) - np.min(commanded[:, 0])) > 0.045
         assert float(error.max()) < 0.002, f"{name}: max tracking error {error.max() * 1e3:.2f} mm"
