@@ -46,14 +46,15 @@ from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any, Final, cast
+from typing import Any, Final
 
-from mcap.writer import CompressionType, IndexType, Writer
+import pydantic_core
 
 from teleop import __version__
 from teleop.arms.base import SetpointSent, Telemetry
 from teleop.errors import RecordingError
 from teleop.frames import Frame
+from teleop.mcap_writer import McapWriter
 from teleop.realtime import set_thread_priority
 
 __all__ = [
@@ -71,9 +72,6 @@ __all__ = [
     "setpoint_message",
     "telemetry_message",
 ]
-
-# Everything but the per-chunk message indexes (see "Memory" above).
-INDEX_TYPES: Final = IndexType.ALL & ~IndexType.MESSAGE
 
 # --------------------------------------------------------------------------------------------
 # Clock
@@ -425,18 +423,14 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
-def _finite(obj: Any) -> Any:
-    """A copy of a JSON-like structure with non-finite floats replaced by None."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, Mapping):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    tolist = getattr(obj, "tolist", None)
-    if callable(tolist):
-        return _finite(tolist())
-    return obj
+def _zstd() -> Callable[[bytes], bytes] | None:
+    """A zstd chunk compressor, or None (uncompressed chunks) when zstandard is unavailable."""
+    try:
+        import zstandard
+    except ImportError:  # pragma: no cover - installed with the mcap package
+        return None
+    compressor = zstandard.ZstdCompressor(level=3)
+    return compressor.compress
 
 
 # --------------------------------------------------------------------------------------------
@@ -465,10 +459,8 @@ class RecorderStats:
 class _UnbufferedFile:
     """A file object whose every write reaches the OS at once (no Python-side buffer).
 
-    The mcap writer accumulates a whole chunk in memory and writes it in a few calls, so this
-    costs a handful of syscalls per chunk and guarantees completed chunks survive a SIGKILL.
-    It deliberately does not derive from ``io.RawIOBase``: the mcap writer would wrap it in a
-    ``BufferedWriter``.
+    The MCAP writer accumulates a whole chunk in memory and writes it in two calls, so this
+    costs a couple of syscalls per chunk and guarantees completed chunks survive a SIGKILL.
     """
 
     def __init__(self, path: Path) -> None:
@@ -580,7 +572,7 @@ class Recorder:
         self._abort = threading.Event()
         self._thread: threading.Thread | None = None
         self._file: _UnbufferedFile | None = None
-        self._writer: Writer | None = None
+        self._writer: McapWriter | None = None
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
@@ -634,24 +626,9 @@ class Recorder:
             self._file = _UnbufferedFile(self.path)
         except OSError as exc:
             raise RecordingError(f"cannot create recording {self.path}: {exc}") from exc
-        compression = CompressionType.NONE
-        if self._compression:
-            compression = CompressionType.ZSTD
-        stream = cast(IO[bytes], self._file)
-        try:
-            writer = Writer(
-                stream,
-                chunk_size=self._chunk_size,
-                compression=compression,
-                index_types=INDEX_TYPES,
-            )
-        except Exception:  # zstandard missing: fall back to uncompressed chunks
-            writer = Writer(
-                stream,
-                chunk_size=self._chunk_size,
-                compression=CompressionType.NONE,
-                index_types=INDEX_TYPES,
-            )
+        writer = McapWriter(
+            self._file, chunk_size=self._chunk_size, compress=_zstd() if self._compression else None
+        )
         self._writer = writer
         now_mono = time.monotonic_ns()
         meta = {
@@ -739,7 +716,7 @@ class Recorder:
                     self._write_recorder_stats(writer)
                     pending = True
                 if pending and now - last_flush >= self._flush_interval_s:
-                    writer.flush()  # type: ignore[no-untyped-call]
+                    writer.flush()
                     if self._fsync:
                         self._file.fsync()
                     pending = False
@@ -756,7 +733,7 @@ class Recorder:
                     break
                 self._stop.wait(0.02)
             self._write_recorder_stats(writer)
-            writer.finish()  # type: ignore[no-untyped-call]
+            writer.finish()
             if self._fsync:
                 self._file.fsync()
         except Exception as exc:  # disk full, I/O error: stop writing, say so
@@ -771,7 +748,7 @@ class Recorder:
             self._abandoned += len(queue)
             queue.clear()
 
-    def _channel(self, writer: Writer, topic: str) -> int:
+    def _channel(self, writer: McapWriter, topic: str) -> int:
         channel_id = self._channels.get(topic)
         if channel_id is not None:
             return channel_id
@@ -779,31 +756,30 @@ class Recorder:
         schema_id = self._schemas.get(spec.schema_name)
         if schema_id is None:
             data = json.dumps(spec.schema, separators=(",", ":")).encode()
-            schema_id = writer.register_schema(spec.schema_name, "jsonschema", data)
+            schema_id = writer.add_schema(spec.schema_name, "jsonschema", data)
             self._schemas[spec.schema_name] = schema_id
-        channel_id = writer.register_channel(topic, "json", schema_id)
+        channel_id = writer.add_channel(topic, "json", schema_id)
         self._channels[topic] = channel_id
         self._sequence[channel_id] = 0
         return channel_id
 
     def _encode(self, message: Any) -> bytes | None:
+        # pydantic_core's serialiser is ~5x faster than json.dumps here. Non-finite floats come
+        # out as the tokens NaN/Infinity; only then is the message encoded again with them as
+        # null (a string that merely contains such a token encodes the same and is not counted).
         try:
-            text = json.dumps(
-                message, separators=(",", ":"), allow_nan=False, default=_json_default
-            )
-        except ValueError:
-            try:
-                text = json.dumps(_finite(message), separators=(",", ":"), default=_json_default)
-            except (TypeError, ValueError):
-                self._failed += 1
-                return None
-            self._sanitized += 1
-        except TypeError:
+            data = pydantic_core.to_json(message, fallback=_json_default, inf_nan_mode="constants")
+            if b"NaN" in data or b"Infinity" in data:
+                clean = pydantic_core.to_json(message, fallback=_json_default, inf_nan_mode="null")
+                if clean != data:
+                    self._sanitized += 1
+                    data = clean
+        except Exception:  # noqa: BLE001 - unserialisable or circular: count it, keep recording
             self._failed += 1
             return None
-        return text.encode()
+        return data
 
-    def _add(self, writer: Writer, topic: str, payload: Any, log_time_ns: int) -> None:
+    def _add(self, writer: McapWriter, topic: str, payload: Any, log_time_ns: int) -> None:
         data = self._encode(payload)
         if data is None:
             return
@@ -811,12 +787,10 @@ class Recorder:
         sequence = self._sequence[channel_id]
         self._sequence[channel_id] = sequence + 1
         t = self.clock.to_wall_ns(log_time_ns)
-        writer.add_message(
-            channel_id, log_time=t, data=data, publish_time=t, sequence=sequence & 0xFFFFFFFF
-        )
+        writer.add_message(channel_id, sequence, t, t, data)
         self._written += 1
 
-    def _write_item(self, writer: Writer, item: _Item) -> None:
+    def _write_item(self, writer: McapWriter, item: _Item) -> None:
         topic, message, log_time_ns = item
         if not isinstance(topic, str):
             self._failed += 1
@@ -831,7 +805,7 @@ class Recorder:
             tcp = pose_in_frame(message.tcp_pose, f"base_{arm}", self.clock.to_wall_ns(log_time_ns))
             self._add(writer, f"/{arm}/tcp", tcp, log_time_ns)
 
-    def _write_recorder_stats(self, writer: Writer) -> None:
+    def _write_recorder_stats(self, writer: McapWriter) -> None:
         now = time.monotonic_ns()
         payload = {
             "at_ns": now,

@@ -202,11 +202,19 @@ def test_bad_payloads_are_counted_not_raised(tmp_path: Path) -> None:
     rec.record("/stats", {"x": object()})
     rec.record("/stats", {"x": float("nan"), "y": [1.0, float("inf")], "z": np.float64(2.5)})
     rec.record(123, {"x": 1})  # type: ignore[arg-type]
-    rec.record("/stats", {"x": 3})
+    circular: dict[str, Any] = {}
+    circular["self"] = circular
+    rec.record("/stats", circular)
+    rec.record("/stats", {"x": 3, "note": "NaN and Infinity as text"})
+    rec.record("/stats", {"v": np.array([1.0, -np.inf], dtype=np.float32)})
     stats = rec.close()
-    assert stats.failed == 2 and stats.sanitized == 1
+    assert stats.failed == 3 and stats.sanitized == 2
     got = [p for topic, _, p in iter_messages(path) if topic == "/stats"]
-    assert got == [{"x": None, "y": [1.0, None], "z": 2.5}, {"x": 3}]
+    assert got == [
+        {"x": None, "y": [1.0, None], "z": 2.5},
+        {"x": 3, "note": "NaN and Infinity as text"},
+        {"v": [1.0, None]},
+    ]
 
 
 def test_close_is_idempotent_and_later_records_drop(tmp_path: Path) -> None:
