@@ -151,6 +151,7 @@ class Scenario:
     paper: bool = False
     analyze: bool = False
     recording: bool = True
+    interleave_s: float = 0.0  # > 0: recording toggled on/off in blocks of this length
 
 
 def scenarios(quick: bool) -> list[Scenario]:
@@ -160,6 +161,7 @@ def scenarios(quick: bool) -> list[Scenario]:
             Scenario("60", 60.0, "sinusoid", 1.5, 5.0),
             Scenario("120", 120.0, "sinusoid", 1.5, 10.0, probe_s=3.0, cpu=True),
             Scenario("120-norec", 120.0, "sinusoid", 1.5, 10.0, cpu=True, recording=False),
+            Scenario("120-ab", 120.0, "sinusoid", 1.5, 16.0, interleave_s=2.0),
             Scenario("1000", 1000.0, "sinusoid", 2.0, 8.0, hold_s=12.0, rss=True),
             Scenario("ours", 60.0, "jabs", 0.5, 10.4, analyze=True),
             Scenario("paper", 60.0, "jabs", 0.5, 10.4, paper=True, analyze=True),
@@ -171,6 +173,7 @@ def scenarios(quick: bool) -> list[Scenario]:
         Scenario("120", 120.0, "sinusoid", 2.0, 30.0, probe_s=10.0, cpu=True),
         Scenario("120-norec", 120.0, "sinusoid", 2.0, 30.0, cpu=True, recording=False),
         Scenario("120-rec2", 120.0, "sinusoid", 2.0, 30.0, cpu=True),
+        Scenario("120-ab", 120.0, "sinusoid", 2.0, 80.0, interleave_s=2.0),
         Scenario("1000", 1000.0, "sinusoid", 3.0, 20.0, hold_s=280.0, rss=True),
         Scenario("ours", 60.0, "jabs", 0.5, 26.0, analyze=True),
         Scenario("paper", 60.0, "jabs", 0.5, 26.0, paper=True, analyze=True),
@@ -214,6 +217,8 @@ class RunResult:
     gc_pauses_ms: dict[int, list[float]] = field(default_factory=dict)
     chunks_per_min: float = math.nan
     load: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    blocks_on: list[list[float]] = field(default_factory=list)  # latencies per on-block
+    blocks_off: list[list[float]] = field(default_factory=list)
 
 
 # -- the paper's 10 Hz packetisation -----------------------------------------------------------
@@ -296,6 +301,39 @@ def _tail(values: Sequence[float], count: int) -> list[float]:
     return list(values[-count:]) if count > 0 else []
 
 
+BLOCK_SETTLE_S = 0.25  # left out after each switch: the recorder's queue fills or drains
+
+
+async def _interleave_recording(
+    service: Service, task: asyncio.Task[int], sc: Scenario, res: RunResult
+) -> None:
+    """Toggle recording on and off in blocks of ``sc.interleave_s`` over the window, in
+    ABBA order (on, off, off, on, ...: a linear drift of the machine cancels), and collect
+    each block's control-loop latencies after a short settle. Off means the service sees no
+    recorder (``service.recorder = None``: nothing is queued); the recorder's thread stays up
+    and idles, waking every 20 ms, so "off" is if anything slightly dearer than no recorder."""
+    recorder = service.recorder
+    if recorder is None:
+        raise RuntimeError("the interleaved scenario needs recording enabled")
+    m = service.metrics
+    blocks = max(4, round(sc.window_s / sc.interleave_s) // 4 * 4)
+    try:
+        for i in range(blocks):
+            on = i % 4 in (0, 3)
+            service.recorder = recorder if on else None
+            await asyncio.sleep(BLOCK_SETTLE_S)
+            sp0 = {a: m.setpoints[a] for a in ARM_NAMES}
+            await asyncio.sleep(sc.interleave_s - BLOCK_SETTLE_S)
+            block: list[float] = []
+            for a in ARM_NAMES:
+                block += _tail(list(m.latency_ms[a]), m.setpoints[a] - sp0[a])
+            (res.blocks_on if on else res.blocks_off).append(block)
+            if task.done():
+                raise RuntimeError("the daemon stopped during the measurement")
+    finally:
+        service.recorder = recorder
+
+
 async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunResult) -> None:
     task = asyncio.create_task(service.run(), name="daemon")
     started = asyncio.create_task(service.started.wait())
@@ -335,6 +373,8 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
         t0_ns = time.monotonic_ns()
         if sc.rss:
             res.rss.append((0.0, rss_bytes()))
+        if sc.interleave_s:
+            await _interleave_recording(service, task, sc, res)
         while (elapsed := time.monotonic() - t0) < sc.window_s:
             await asyncio.sleep(min(1.0, sc.window_s - elapsed))
             if sc.rss:
@@ -953,6 +993,7 @@ def rows_for(results: dict[str, RunResult], quick: bool) -> list[Row]:
                 )
             )
     rows += _recording_rows(results)
+    rows += _interleaved_rows(results)
     idle = results.get("idle")
     if idle is not None and idle.lag_with_ms:
         rows.append(row("event-loop lag p99, idle loop", summarize(idle.wake_with_ms).p99, "ms"))
@@ -998,11 +1039,10 @@ def _recording_rows(results: dict[str, RunResult]) -> list[Row]:
     which = "mean of the on runs - off" if again is not None else "on - off"
     rows += [
         row(
-            f"recording's cost on latency p99 @120 Hz ({which})",
+            f"recording's cost on latency p99 @120 Hz, separate runs ({which})",
             on_p99 - lat_off.p99,
             "ms",
-            le=RECORDING_COST_P99_MS,
-            goal=f"<= {RECORDING_COST_P99_MS:g} ms",
+            goal="context: judged on the interleaved run",
         ),
         row(f"recording's cost on latency p50 @120 Hz ({which})", on_p50 - lat_off.p50, "ms"),
         row(
@@ -1020,6 +1060,62 @@ def _recording_rows(results: dict[str, RunResult]) -> list[Row]:
         ),
     ]
     return rows
+
+
+def _p99_cost(on: list[list[float]], off: list[list[float]]) -> float:
+    pooled_on = np.concatenate([np.asarray(b, dtype=np.float64) for b in on])
+    pooled_off = np.concatenate([np.asarray(b, dtype=np.float64) for b in off])
+    return float(np.percentile(pooled_on, 99) - np.percentile(pooled_off, 99))
+
+
+def _interleaved_rows(results: dict[str, RunResult]) -> list[Row]:
+    """The recording's cost from one run with recording toggled in ABBA blocks: the p99 of
+    the pooled on-blocks minus that of the off-blocks, a 95 % interval from resampling whole
+    blocks, and an A/A check (alternate on-blocks against each other, same for off)."""
+    res = results.get("120-ab")
+    if res is None or len(res.blocks_on) < 2 or len(res.blocks_off) < 2:
+        return []
+    on, off = res.blocks_on, res.blocks_off
+    if not all(on) or not all(off):
+        return [row("recording's cost, interleaved: a block had no set-points", math.nan, "ms")]
+    cost = _p99_cost(on, off)
+    rng = np.random.default_rng(12345)
+    resampled = [
+        _p99_cost(
+            [on[i] for i in rng.integers(0, len(on), len(on))],
+            [off[i] for i in rng.integers(0, len(off), len(off))],
+        )
+        for _ in range(1000)
+    ]
+    low, high = (float(v) for v in np.percentile(resampled, [2.5, 97.5]))
+    noise = (abs(_p99_cost(on[0::2], on[1::2])) + abs(_p99_cost(off[0::2], off[1::2]))) / 2.0
+    pooled_on = summarize([v for b in on for v in b])
+    pooled_off = summarize([v for b in off for v in b])
+    blocks = f"{len(on)}+{len(off)} blocks of {res.scenario.interleave_s:g} s"
+    return [
+        row(
+            f"control-loop latency p99 @120 Hz, interleaved, recording on ({blocks})",
+            pooled_on.p99,
+            "ms",
+        ),
+        row("control-loop latency p99 @120 Hz, interleaved, recording off", pooled_off.p99, "ms"),
+        row(
+            "recording's cost on latency p99 @120 Hz (interleaved on - off)",
+            cost,
+            "ms",
+            le=RECORDING_COST_P99_MS,
+            goal=f"<= {RECORDING_COST_P99_MS:g} ms",
+        ),
+        row("  95 % interval of that cost (blocks resampled), low", low, "ms"),
+        row("  95 % interval of that cost (blocks resampled), high", high, "ms"),
+        row("  A/A noise: alternate blocks of the same kind, mean |p99 difference|", noise, "ms"),
+        row(
+            "recording's cost on latency p50 @120 Hz (interleaved on - off)",
+            pooled_on.p50 - pooled_off.p50,
+            "ms",
+        ),
+        row("recorder: messages dropped @120 Hz, interleaved run", res.recorder_dropped, "", le=0),
+    ]
 
 
 def _baseline_rows(results: dict[str, RunResult]) -> list[Row]:

@@ -155,7 +155,9 @@ def test_random_streams_never_jump_and_never_move_when_stopped(steps: list[dict]
                 _hand(
                     h["id"] * 10 + (arm == "left"),
                     kind,
-                    *h["pos"],
+                    h["pos"][0],
+                    h["pos"][1],
+                    h["pos"][2],
                     h["normal"],
                     h["grab"],
                     h["confidence"],

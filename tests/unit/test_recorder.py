@@ -25,6 +25,7 @@ from teleop.recorder import (
     GENERIC_SCHEMA_NAME,
     RECORDER_TOPIC,
     TOPICS,
+    FrameClock,
     Recorder,
     SessionClock,
     pose_in_frame,
@@ -364,3 +365,80 @@ def test_tiny_rotation_quaternion_is_accurate() -> None:
     q = rotvec_to_quaternion(1e-9, 0.0, 0.0)
     assert q == pytest.approx((5e-10, 0.0, 0.0, 1.0), abs=1e-18)
     assert rotvec_to_quaternion(0.0, 0.0, 0.0) == (0.0, 0.0, 0.0, 1.0)
+
+
+# -- the writer thread's frame clock ------------------------------------------------------------
+
+
+def test_frame_clock_needs_a_steady_stream() -> None:
+    """No prediction before 9 events, when the stream went stale, or when it is too fast."""
+    clock = FrameClock()
+    for i in range(8):
+        clock.tick(1_000_000_000 + i * 8_333_333)
+    assert clock.grid() is None
+    assert clock.quiet_after(0, 3_000_000, stale_ns=80_000_000, now_ns=1_060_000_000) is None
+    last = 1_000_000_000 + 8 * 8_333_333
+    clock.tick(last)
+    fit = clock.grid()
+    assert fit is not None and fit[0] == last and fit[1] == pytest.approx(8_333_333, abs=1)
+    assert clock.quiet_after(last, 3_000_000, stale_ns=80_000_000, now_ns=last) == last + 3_000_000
+    assert clock.quiet_after(last, 3_000_000, stale_ns=80_000_000, now_ns=last + 80_000_001) is None
+    assert clock.quiet_after(last, 4_200_000, stale_ns=80_000_000, now_ns=last) is None
+    clock.tick(last)  # repeated or out of order: ignored
+    clock.tick(last - 5)
+    assert clock.grid() == fit
+
+
+def test_frame_clock_counts_missed_frames_as_empty_slots() -> None:
+    """Frames 5, 12 and 30 of 33 never came and the others are up to 1 ms late: the fitted
+    grid is the true one (a missed frame is a slot, not a longer period)."""
+    period = 8_333_333
+    late = [(i * 7919) % 1_000_000 for i in range(33)]  # 0..1 ms, scattered
+    clock = FrameClock()
+    for i in range(33):
+        if i not in (5, 12, 30):
+            clock.tick(10**9 + i * period + late[i])
+    fit = clock.grid()
+    assert fit is not None
+    slot, p = fit
+    assert abs(p - period) < 50_000
+    assert abs(slot - (10**9 + 32 * period + 500_000)) < 600_000  # mean lateness ~0.5 ms
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    period=st.integers(2_000_000, 50_000_000),
+    jitter=st.lists(st.integers(-200_000, 200_000), min_size=9, max_size=40),
+    missed=st.sets(st.integers(1, 38), max_size=3),
+    ahead=st.integers(0, 100_000_000),
+    delay=st.integers(0, 1_000_000),
+)
+def test_frame_clock_predicts_the_quiet_point(
+    period: int, jitter: list[int], missed: set[int], ahead: int, delay: int
+) -> None:
+    """Jittered (+-0.2 ms), occasionally missing frames: the fitted period and phase stay
+    within a small multiple of the jitter, and the quiet point is the first fitted
+    ``frame + delay`` at or after t, never more than a period later."""
+    clock = FrameClock()
+    slots = [i for i in range(len(jitter)) if i not in missed]
+    times = [10**9 + i * period + jitter[i] for i in slots]
+    for t in times:
+        clock.tick(t)
+    fit = clock.grid()
+    if len(times) < 9:
+        assert fit is None
+        return
+    assert fit is not None
+    slot, p = fit
+    assert abs(p - period) <= 100_000
+    # The least-squares line through 9+ points moves by at most ~1.5x the largest jitter at
+    # its end point: the bound is twice the jitter.
+    assert abs(slot - (10**9 + slots[-1] * period)) <= 400_000
+    t = times[-1] + ahead
+    wake = clock.quiet_after(t, delay, stale_ns=10**12, now_ns=t)
+    if p < 2 * delay:
+        assert wake is None
+        return
+    assert wake is not None and t <= wake <= max(t, slot + delay) + p + 1
+    k = (wake - slot - delay) / p
+    assert abs(k - round(k)) < 1e-6 * max(1.0, k) + 2 / p

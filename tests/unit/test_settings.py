@@ -69,4 +69,4 @@ def test_settings_are_frozen() -> None:
     """Settings cannot be changed after they are built."""
     settings = Settings()
     with pytest.raises(Exception, match="frozen"):
-        settings.mapping.gain = 3.0  # type: ignore[misc]
+        settings.mapping.gain = 3.0

@@ -87,7 +87,7 @@ async def _wait(predicate: object, within_s: float = 2.0) -> None:
 
 def _target(i: int, dx: float = 0.0) -> Target:
     pose = (HOME[0] + dx, *HOME[1:])
-    return Target(pose, i, time.monotonic_ns())  # type: ignore[arg-type]
+    return Target(pose, i, time.monotonic_ns())
 
 
 def test_new_target_is_sent_once_as_setpoint_and_streamed() -> None:
