@@ -218,6 +218,7 @@ class RunResult:
     chunks_per_min: float = math.nan
     load: tuple[float, float, float] = (0.0, 0.0, 0.0)
     blocks_on: list[list[float]] = field(default_factory=list)  # latencies per on-block
+    safety_causes: list[str] = field(default_factory=list)  # transitions in the window
     blocks_off: list[list[float]] = field(default_factory=list)
 
 
@@ -365,6 +366,7 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
         cycles0 = {a: writers[a].stats.cycles for a in ARM_NAMES}
         skew0 = len(m.skew_ms)
         frames0, dropped0 = m.frames, service.intake.dropped
+        transitions0 = m.transitions
         gc_monitor = GcMonitor()
         gc_monitor.start()
         meter = CpuMeter(["self", *sim_pids])
@@ -401,6 +403,8 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
                 count = min(len(late), stats.cycles - cycles0[a])
             res.lateness_ms += [v / 1e6 for v in _tail(late, count)]
             res.servo_hz[a] = (stats.servo_calls - calls0[a]) / wall
+        new = m.transitions - transitions0
+        res.safety_causes = list(m.recent_transitions)[-new:] if new > 0 else []
         res.skew_ms = _tail(list(m.skew_ms), len(m.skew_ms) - skew0)
         res.frames = m.frames - frames0
         res.intake_dropped = service.intake.dropped - dropped0
@@ -867,7 +871,17 @@ def _rss_rows(res: RunResult, quick: bool) -> list[Row]:
 
 def rows_for(results: dict[str, RunResult], quick: bool) -> list[Row]:
     """The table rows from the scenario results."""
-    rows: list[Row] = []
+    rows: list[Row] = [
+        row(
+            f"scenario {key}: safety transitions in the measured window",
+            len(res.safety_causes),
+            "",
+            le=0,
+            goal="0 (its figures cover less than the window; causes on stderr)",
+        )
+        for key, res in results.items()
+        if res.safety_causes
+    ]
     for key in ("60", "120", "1000"):
         res = results.get(key)
         if res is None:
@@ -1233,6 +1247,7 @@ def _describe(res: RunResult) -> str:
         f"unmatched {res.wire_unmatched}); frames {res.frames}/{res.frames_sent}; "
         f"CPU {res.cpu_percent:.1f} %, sims {[round(c, 1) for c in res.sims_cpu_percent]}; "
         f"load {res.load[0]:.2f}"
+        + (f"; SAFETY TRANSITIONS in the window: {res.safety_causes}" if res.safety_causes else "")
     )
 
 

@@ -154,6 +154,8 @@ class ServiceMetrics:
     )
     skew_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     transitions: int = 0
+    # "arm: FROM -> TO (cause)" of the latest safety transitions, newest last.
+    recent_transitions: deque[str] = field(default_factory=lambda: deque(maxlen=100))
     grip_commands: int = 0
 
 
@@ -534,6 +536,9 @@ class Service:
                 writer.set_action(action)
         for t in transitions:
             self.metrics.transitions += 1
+            self.metrics.recent_transitions.append(
+                f"{t.arm}: {t.from_state.value} -> {t.to_state.value} ({t.cause})"
+            )
             log.info(
                 "safety transition",
                 arm=t.arm,

@@ -121,6 +121,12 @@ async def _run_sweep(
             assert both_in(service, SafetyState.RUN), f"left RUN: {log.changes}"
             counts = dict(service.metrics.setpoints)
             invalid = service.tracking.stats.invalid_total
+            recent = list(service.metrics.recent_transitions)
+            transitions = service.metrics.transitions
+    # The service's own list of transitions: both arms entered RUN, named with the cause.
+    assert len(recent) == transitions
+    for arm in ARM_NAMES:
+        assert any(r.startswith(f"{arm}: ") and "-> RUN (" in r for r in recent), recent
     return {"setpoints": counts, "invalid": invalid, "changes": log.changes}
 
 
