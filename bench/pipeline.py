@@ -69,6 +69,7 @@ import json
 import math
 import re
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -219,6 +220,8 @@ class RunResult:
     load: tuple[float, float, float] = (0.0, 0.0, 0.0)
     blocks_on: list[list[float]] = field(default_factory=list)  # latencies per on-block
     safety_causes: list[str] = field(default_factory=list)  # transitions in the window
+    stalls_ms: list[float] = field(default_factory=list)  # machine stalls in the window
+    stall_probe_priority: int = 0
     blocks_off: list[list[float]] = field(default_factory=list)
 
 
@@ -440,6 +443,44 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
         await task
 
 
+class _StallProbe:
+    """``bench.stall_probe`` as a child process for the length of one scenario."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.priority = 0
+        self.stalls: list[tuple[int, int]] = []
+
+    def __enter__(self) -> _StallProbe:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "bench.stall_probe", str(self.out)],
+            stdout=subprocess.PIPE,
+            cwd=Path(__file__).resolve().parent.parent,
+        )
+        assert self.proc.stdout is not None
+        self.proc.stdout.readline()  # "ready" (or EOF if it failed: then no stalls are known)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.proc is None:
+            return
+        self.proc.terminate()
+        try:
+            self.proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        try:
+            data = json.loads(self.out.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return
+        self.priority = int(data.get("priority", 0))
+        self.stalls = [(int(t), int(late)) for t, late in data.get("stalls", [])]
+
+
 def run_scenario(sc: Scenario, hosts: Sequence[str], workdir: Path) -> RunResult:
     """Start the simulators, run the daemon, stop everything, post-process the records."""
     res = RunResult(sc)
@@ -449,6 +490,7 @@ def run_scenario(sc: Scenario, hosts: Sequence[str], workdir: Path) -> RunResult
     log_file = open(workdir / "daemon.log", "w", encoding="utf-8")  # noqa: SIM115
     try:
         with ExitStack() as stack:
+            probe = stack.enter_context(_StallProbe(workdir / "stalls.json"))
             tracking = stack.enter_context(
                 SimProcess(
                     [
@@ -493,12 +535,14 @@ def run_scenario(sc: Scenario, hosts: Sequence[str], workdir: Path) -> RunResult
             gc.collect()
             gc.freeze()  # what is left belongs to the harness: keep it out of later GC passes
         res.load = load_average()
+        t0_ns, t1_ns = res.window_ns
+        res.stall_probe_priority = probe.priority
+        res.stalls_ms = [late / 1e6 for t, late in probe.stalls if t0_ns <= t < t1_ns]
         if exit_code != 0:
             raise RuntimeError(f"the daemon exited with {exit_code} (see {workdir}/daemon.log)")
     finally:
         log_file.close()
         configure_logging("warning", "json", stream=sys.stderr)
-    t0_ns, t1_ns = res.window_ns
     sent = _tracking_sent(track_path)
     res.frames_sent = sum(1 for t in sent.values() if t0_ns <= t < t1_ns)
     if not sc.recording:
@@ -913,6 +957,7 @@ def rows_for(results: dict[str, RunResult], quick: bool) -> list[Row]:
         ]
         jit = summarize(res.lateness_ms)
         rows.append(row(f"servo period jitter p99 {at}", jit.p99, "ms", le=JITTER_P99_MS))
+        rows += _stall_rows(res, at)
         rate = min(res.servo_hz.values()) if res.servo_hz else math.nan
         rows.append(
             row(
@@ -1082,6 +1127,25 @@ def _p99_cost(on: list[list[float]], off: list[list[float]]) -> float:
     return float(np.percentile(pooled_on, 99) - np.percentile(pooled_off, 99))
 
 
+def _stall_rows(res: RunResult, at: str) -> list[Row]:
+    """The machine's own stalls in the window, as seen by `bench.stall_probe` (context for
+    the max rows: a daemon outlier that coincides with one is the machine's)."""
+    who = (
+        f"RT {res.stall_probe_priority} probe, above the daemon"
+        if res.stall_probe_priority
+        else "normal-priority probe"
+    )
+    return [
+        row(f"  machine stalls > 2 ms ({who}) {at}", len(res.stalls_ms), ""),
+        row(
+            f"  machine's longest stall {at}",
+            max(res.stalls_ms) if res.stalls_ms else 0.0,
+            "ms",
+            digits=1,
+        ),
+    ]
+
+
 def _interleaved_rows(results: dict[str, RunResult]) -> list[Row]:
     """The recording's cost from one run with recording toggled in ABBA blocks: the p99 of
     the pooled on-blocks minus that of the off-blocks, a 95 % interval from resampling whole
@@ -1129,6 +1193,7 @@ def _interleaved_rows(results: dict[str, RunResult]) -> list[Row]:
             "ms",
         ),
         row("recorder: messages dropped @120 Hz, interleaved run", res.recorder_dropped, "", le=0),
+        *_stall_rows(res, "@120 Hz, interleaved run"),
     ]
 
 
@@ -1247,6 +1312,10 @@ def _describe(res: RunResult) -> str:
         f"unmatched {res.wire_unmatched}); frames {res.frames}/{res.frames_sent}; "
         f"CPU {res.cpu_percent:.1f} %, sims {[round(c, 1) for c in res.sims_cpu_percent]}; "
         f"load {res.load[0]:.2f}"
+        + (
+            f"; machine stalls > 2 ms: {len(res.stalls_ms)}, longest "
+            f"{max(res.stalls_ms, default=0.0):.1f} ms"
+        )
         + (f"; SAFETY TRANSITIONS in the window: {res.safety_causes}" if res.safety_causes else "")
     )
 

@@ -239,3 +239,54 @@ def test_paper_packet_clock_slips_one_period_over_the_run(pipeline: ModuleType) 
     span = sc.warmup_s + sc.window_s
     ticks_nominal = span * 10.0
     assert ticks_nominal - span * rate == pytest.approx(1.0, rel=1e-2)
+
+
+def test_interleaved_rows_measure_a_known_shift(pipeline: ModuleType) -> None:
+    """On-blocks whose tail is 0.3 ms slower than the off-blocks' give a cost of 0.3 ms, an
+    interval around it, and the judged row fails; equal blocks give ~0 and pass."""
+    rng = np.random.default_rng(7)
+
+    def blocks(shift: float) -> list[list[float]]:
+        return [list(rng.gamma(4.0, 0.2, 500) + shift * (rng.random(500) > 0.9)) for _ in range(10)]
+
+    def result(on_shift: float) -> Any:
+        sc = pipeline.Scenario("120-ab", 120.0, "sinusoid", 1.0, 20.0, interleave_s=2.0)
+        return pipeline.RunResult(sc, blocks_on=blocks(on_shift), blocks_off=blocks(0.0))
+
+    rows = {r["name"]: r for r in pipeline._interleaved_rows({"120-ab": result(3.0)})}
+    cost = rows["recording's cost on latency p99 @120 Hz (interleaved on - off)"]
+    low = rows["  95 % interval of that cost (blocks resampled), low"]["value"]
+    high = rows["  95 % interval of that cost (blocks resampled), high"]["value"]
+    assert cost["ok"] is False and low < cost["value"] < high and low > 1.0
+    rows = {r["name"]: r for r in pipeline._interleaved_rows({"120-ab": result(0.0)})}
+    cost = rows["recording's cost on latency p99 @120 Hz (interleaved on - off)"]
+    assert abs(cost["value"]) < 0.25
+    assert pipeline._interleaved_rows({}) == []
+
+
+def test_stall_probe_sees_a_stopped_process(tmp_path: Path) -> None:
+    """The probe stopped for 0.2 s (SIGSTOP) reports one stall of about that length."""
+    import signal
+    import subprocess
+
+    out = tmp_path / "stalls.json"
+    with subprocess.Popen(
+        [sys.executable, "-m", "bench.stall_probe", str(out), "--priority", "0"],
+        stdout=subprocess.PIPE,
+        cwd=REPO,
+    ) as proc:
+        try:
+            assert proc.stdout is not None and proc.stdout.readline().strip() == b"ready"
+            time.sleep(0.1)
+            proc.send_signal(signal.SIGSTOP)
+            time.sleep(0.2)
+            proc.send_signal(signal.SIGCONT)
+            time.sleep(0.1)
+        finally:
+            proc.terminate()
+            assert proc.wait(10.0) == 0
+    import json
+
+    stalls = json.loads(out.read_text())["stalls"]
+    longest = max(late for _, late in stalls) / 1e6
+    assert 150.0 < longest < 1000.0, stalls
