@@ -490,17 +490,19 @@ class FrameClock:
             return None
         return last + round(my - period * mx), period
 
-    def quiet_after(self, t_ns: int, delay_ns: int, *, stale_ns: int, now_ns: int) -> int | None:
-        """The first ``slot + k * period + delay_ns`` (k >= 0) at or after ``t_ns``; None if
-        the newest event is older than ``stale_ns`` at ``now_ns`` or the period is under
-        ``2 * delay_ns``."""
+    def quiet_after(
+        self, t_ns: int, delay_ns: int, *, stale_ns: int, now_ns: int, min_period_ns: int = 0
+    ) -> int | None:
+        """The first ``slot + k * period + d`` (k >= 0) at or after ``t_ns``, with ``d`` the
+        smaller of ``delay_ns`` and half a period; None if the newest event is older than
+        ``stale_ns`` at ``now_ns`` or the period is under ``min_period_ns``."""
         fit = self.grid()
         if fit is None or now_ns - self._times[-1] > stale_ns:
             return None
         slot, period = fit
-        if period < 2 * delay_ns:
+        if period < min_period_ns:
             return None
-        first = slot + delay_ns
+        first = slot + min(delay_ns, round(period / 2))
         if first >= t_ns:
             return first
         wake = first + math.ceil(math.ceil((t_ns - first) / period) * period)
@@ -594,13 +596,13 @@ class Recorder:
 
     When it is idle it does not wake on a fixed timer but between frames: from the receive
     times of the messages on ``cycle_topic`` (the tracking frames) it learns the frame period
-    and phase (:class:`FrameClock`), and sleeps until ``cycle_delay_s`` after a predicted
-    frame, the first such point at least half of ``wake_interval_s`` from now. By then that
-    frame's set-points have gone out and the next frame is still ahead, so its work does not
-    meet a frame on the GIL (with a fixed timer, a frame arriving during a batch waited up to
-    one slice: +0.16 ms on the latency p99 at 120 Hz). Without a steady frame clock (no
-    frames for ``4 * wake_interval_s``, or a period shorter than ``2 * cycle_delay_s``) it
-    wakes every
+    and phase (:class:`FrameClock`), and sleeps until ``cycle_delay_s`` (at most half a
+    period) after a predicted frame, the first such point at least half of
+    ``wake_interval_s`` from now. By then that frame's set-points have gone out and the next
+    frame is still ahead, so its work does not meet a frame on the GIL (with a fixed 20 ms
+    timer 5 % of the set-points at 120 Hz met a batch, which raised the latency p99 by about
+    0.2 ms). Without a steady frame clock (no frames for ``4 * wake_interval_s``, or a period
+    under ``min_cycle_s``) it wakes every
     ``wake_interval_s``.
     """
 
@@ -620,7 +622,8 @@ class Recorder:
         yield_s: float = 0.0002,
         realtime_priority: int = 0,
         cycle_topic: str | None = "/hands",
-        cycle_delay_s: float = 0.003,
+        cycle_delay_s: float = 0.004,
+        min_cycle_s: float = 0.004,
         wake_interval_s: float = 0.02,
     ) -> None:
         if queue_size < 1:
@@ -644,6 +647,7 @@ class Recorder:
         self._cycle_topic = cycle_topic
         self._cycle = FrameClock()
         self._cycle_delay_ns = round(cycle_delay_s * 1e9)
+        self._min_cycle_ns = round(min_cycle_s * 1e9)
         self._wake_interval_ns = round(wake_interval_s * 1e9)
 
         self._queue: collections.deque[_Item] = collections.deque()
@@ -845,6 +849,7 @@ class Recorder:
             self._cycle_delay_ns,
             stale_ns=4 * self._wake_interval_ns,
             now_ns=now,
+            min_period_ns=self._min_cycle_ns,
         )
         return (earliest if wake is None else wake) / 1e9 - now / 1e9
 

@@ -383,7 +383,14 @@ def test_frame_clock_needs_a_steady_stream() -> None:
     assert fit is not None and fit[0] == last and fit[1] == pytest.approx(8_333_333, abs=1)
     assert clock.quiet_after(last, 3_000_000, stale_ns=80_000_000, now_ns=last) == last + 3_000_000
     assert clock.quiet_after(last, 3_000_000, stale_ns=80_000_000, now_ns=last + 80_000_001) is None
-    assert clock.quiet_after(last, 4_200_000, stale_ns=80_000_000, now_ns=last) is None
+    # The delay is at most half a period; a stream faster than min_period_ns is not followed.
+    assert clock.quiet_after(last, 6_000_000, stale_ns=80_000_000, now_ns=last) == last + 4_166_666
+    assert (
+        clock.quiet_after(
+            last, 3_000_000, stale_ns=80_000_000, now_ns=last, min_period_ns=8_400_000
+        )
+        is None
+    )
     clock.tick(last)  # repeated or out of order: ignored
     clock.tick(last - 5)
     assert clock.grid() == fit
@@ -411,7 +418,7 @@ def test_frame_clock_counts_missed_frames_as_empty_slots() -> None:
     jitter=st.lists(st.integers(-200_000, 200_000), min_size=9, max_size=40),
     missed=st.sets(st.integers(1, 38), max_size=3),
     ahead=st.integers(0, 100_000_000),
-    delay=st.integers(0, 1_000_000),
+    delay=st.integers(0, 30_000_000),
 )
 def test_frame_clock_predicts_the_quiet_point(
     period: int, jitter: list[int], missed: set[int], ahead: int, delay: int
@@ -436,9 +443,7 @@ def test_frame_clock_predicts_the_quiet_point(
     assert abs(slot - (10**9 + slots[-1] * period)) <= 400_000
     t = times[-1] + ahead
     wake = clock.quiet_after(t, delay, stale_ns=10**12, now_ns=t)
-    if p < 2 * delay:
-        assert wake is None
-        return
-    assert wake is not None and t <= wake <= max(t, slot + delay) + p + 1
-    k = (wake - slot - delay) / p
+    d = min(delay, round(p / 2))
+    assert wake is not None and t <= wake <= max(t, slot + d) + p + 1
+    k = (wake - slot - d) / p
     assert abs(k - round(k)) < 1e-6 * max(1.0, k) + 2 / p
