@@ -219,9 +219,19 @@ class RunResult:
     chunks_per_min: float = math.nan
     load: tuple[float, float, float] = (0.0, 0.0, 0.0)
     blocks_on: list[list[float]] = field(default_factory=list)  # latencies per on-block
+    block_spans: list[tuple[bool, int, int]] = field(default_factory=list)  # (on, t0, t1) ns
+    block_sent_ns: list[list[int]] = field(default_factory=list)  # per block, as its latencies
+    stall_spans_ns: list[tuple[int, int]] = field(default_factory=list)  # machine stalls
+
+    def blocks_on_off_order(self) -> list[list[float]]:
+        """The blocks' latencies in the order they ran (block_spans' order)."""
+        it = {True: iter(self.blocks_on), False: iter(self.blocks_off)}
+        return [next(it[on]) for on, _, _ in self.block_spans]
+
     safety_causes: list[str] = field(default_factory=list)  # transitions in the window
     stalls_ms: list[float] = field(default_factory=list)  # machine stalls in the window
     stall_probe_priority: int = 0
+    stalls_in_blocks: dict[bool, int] = field(default_factory=dict)  # > 5 ms, on/off blocks
     blocks_off: list[list[float]] = field(default_factory=list)
 
 
@@ -327,11 +337,16 @@ async def _interleave_recording(
             service.recorder = recorder if on else None
             await asyncio.sleep(BLOCK_SETTLE_S)
             sp0 = {a: m.setpoints[a] for a in ARM_NAMES}
+            start_ns = time.monotonic_ns()
             await asyncio.sleep(sc.interleave_s - BLOCK_SETTLE_S)
+            res.block_spans.append((on, start_ns, time.monotonic_ns()))
             block: list[float] = []
+            sent: list[int] = []
             for a in ARM_NAMES:
                 block += _tail(list(m.latency_ms[a]), m.setpoints[a] - sp0[a])
+                sent += [int(v) for v in _tail(list(m.sent_ns[a]), m.setpoints[a] - sp0[a])]
             (res.blocks_on if on else res.blocks_off).append(block)
+            res.block_sent_ns.append(sent)
             if task.done():
                 raise RuntimeError("the daemon stopped during the measurement")
     finally:
@@ -538,6 +553,15 @@ def run_scenario(sc: Scenario, hosts: Sequence[str], workdir: Path) -> RunResult
         t0_ns, t1_ns = res.window_ns
         res.stall_probe_priority = probe.priority
         res.stalls_ms = [late / 1e6 for t, late in probe.stalls if t0_ns <= t < t1_ns]
+        res.stall_spans_ns = [(t - late, t) for t, late in probe.stalls]
+        res.stalls_in_blocks = {
+            on: sum(
+                1
+                for t, late in probe.stalls
+                if late > 5_000_000 and any(o == on and a <= t < b for o, a, b in res.block_spans)
+            )
+            for on in (True, False)
+        }
         if exit_code != 0:
             raise RuntimeError(f"the daemon exited with {exit_code} (see {workdir}/daemon.log)")
     finally:
@@ -1146,16 +1170,34 @@ def _stall_rows(res: RunResult, at: str) -> list[Row]:
     ]
 
 
-def _interleaved_rows(results: dict[str, RunResult]) -> list[Row]:
-    """The recording's cost from one run with recording toggled in ABBA blocks: the p99 of
-    the pooled on-blocks minus that of the off-blocks, a 95 % interval from resampling whole
-    blocks, and an A/A check (alternate on-blocks against each other, same for off)."""
-    res = results.get("120-ab")
-    if res is None or len(res.blocks_on) < 2 or len(res.blocks_off) < 2:
-        return []
-    on, off = res.blocks_on, res.blocks_off
-    if not all(on) or not all(off):
-        return [row("recording's cost, interleaved: a block had no set-points", math.nan, "ms")]
+STALL_REACH_NS = 5_000_000  # a frame that arrives this soon after a stall still queues behind it
+
+
+def _clear_of_stalls(res: RunResult) -> tuple[list[list[float]], list[list[float]]]:
+    """The on- and off-blocks without the set-points whose frame was in flight during a
+    machine stall (received before the stall ended, plus `STALL_REACH_NS`, and sent after it
+    began). The stalls are the machine's (the probe runs above the daemon), so they land in
+    either kind of block by chance; leaving them out of both takes their noise out."""
+    spans = np.array(res.stall_spans_ns or [(0, 0)], dtype=np.int64)
+    kept: dict[bool, list[list[float]]] = {True: [], False: []}
+    for (on, _, _), lat, sent in zip(
+        res.block_spans, res.blocks_on_off_order(), res.block_sent_ns, strict=True
+    ):
+        lat_a = np.asarray(lat, dtype=np.float64)
+        sent_a = np.asarray(sent, dtype=np.int64)
+        received = sent_a - (lat_a * 1e6).astype(np.int64)
+        hit = np.zeros(lat_a.size, dtype=bool)
+        for begin, end in spans:
+            hit |= (received < end + STALL_REACH_NS) & (sent_a > begin)
+        kept[on].append(lat_a[~hit].tolist())
+    return kept[True], kept[False]
+
+
+def _cost_with_interval(
+    on: list[list[float]], off: list[list[float]]
+) -> tuple[float, float, float, float]:
+    """p99 on - off of the pooled blocks, its 95 % interval from resampling whole blocks,
+    and the A/A noise (alternate blocks of the same kind, mean |p99 difference|)."""
     cost = _p99_cost(on, off)
     rng = np.random.default_rng(12345)
     resampled = [
@@ -1167,10 +1209,25 @@ def _interleaved_rows(results: dict[str, RunResult]) -> list[Row]:
     ]
     low, high = (float(v) for v in np.percentile(resampled, [2.5, 97.5]))
     noise = (abs(_p99_cost(on[0::2], on[1::2])) + abs(_p99_cost(off[0::2], off[1::2]))) / 2.0
+    return cost, low, high, noise
+
+
+def _interleaved_rows(results: dict[str, RunResult]) -> list[Row]:
+    """The recording's cost from one run with recording toggled in ABBA blocks: the p99 of
+    the pooled on-blocks minus that of the off-blocks, a 95 % interval from resampling whole
+    blocks, and an A/A check (alternate on-blocks against each other, same for off); then the
+    same without the set-points a machine stall hit (`_clear_of_stalls`)."""
+    res = results.get("120-ab")
+    if res is None or len(res.blocks_on) < 2 or len(res.blocks_off) < 2:
+        return []
+    on, off = res.blocks_on, res.blocks_off
+    if not all(on) or not all(off):
+        return [row("recording's cost, interleaved: a block had no set-points", math.nan, "ms")]
+    cost, low, high, noise = _cost_with_interval(on, off)
     pooled_on = summarize([v for b in on for v in b])
     pooled_off = summarize([v for b in off for v in b])
     blocks = f"{len(on)}+{len(off)} blocks of {res.scenario.interleave_s:g} s"
-    return [
+    rows = [
         row(
             f"control-loop latency p99 @120 Hz, interleaved, recording on ({blocks})",
             pooled_on.p99,
@@ -1194,7 +1251,30 @@ def _interleaved_rows(results: dict[str, RunResult]) -> list[Row]:
         ),
         row("recorder: messages dropped @120 Hz, interleaved run", res.recorder_dropped, "", le=0),
         *_stall_rows(res, "@120 Hz, interleaved run"),
+        row(
+            "  machine stalls > 5 ms in recording-on blocks",
+            res.stalls_in_blocks.get(True, 0),
+            "",
+            goal=f"(in off blocks: {res.stalls_in_blocks.get(False, 0)})",
+        ),
     ]
+    if len(res.block_sent_ns) == len(res.block_spans) == len(on) + len(off):
+        clear_on, clear_off = _clear_of_stalls(res)
+        if all(clear_on) and all(clear_off):
+            c_cost, c_low, c_high, c_noise = _cost_with_interval(clear_on, clear_off)
+            left_out = pooled_on.n + pooled_off.n - sum(len(b) for b in clear_on + clear_off)
+            rows += [
+                row(
+                    "recording's cost on latency p99, set-points clear of machine stalls",
+                    c_cost,
+                    "ms",
+                    goal=f"({left_out} of {pooled_on.n + pooled_off.n} set-points left out)",
+                ),
+                row("  95 % interval of that cost, low", c_low, "ms"),
+                row("  95 % interval of that cost, high", c_high, "ms"),
+                row("  A/A noise of that cost", c_noise, "ms"),
+            ]
+    return rows
 
 
 def _baseline_rows(results: dict[str, RunResult]) -> list[Row]:

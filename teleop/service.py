@@ -152,6 +152,10 @@ class ServiceMetrics:
     latency_ms: dict[str, deque[float]] = field(
         default_factory=lambda: {a: deque(maxlen=100_000) for a in ARM_NAMES}
     )
+    # When each of those set-points was sent (time.monotonic_ns()), entry by entry.
+    sent_ns: dict[str, deque[int]] = field(
+        default_factory=lambda: {a: deque(maxlen=100_000) for a in ARM_NAMES}
+    )
     skew_ms: deque[float] = field(default_factory=lambda: deque(maxlen=100_000))
     transitions: int = 0
     # "arm: FROM -> TO (cause)" of the latest safety transitions, newest last.
@@ -562,6 +566,7 @@ class Service:
         arm = sent.arm
         self.metrics.setpoints[arm] += 1
         self.metrics.latency_ms[arm].append((sent.sent_ns - sent.frame_received_ns) / 1e6)
+        self.metrics.sent_ns[arm].append(sent.sent_ns)
         other = self._pending_skew.pop(sent.frame_id, None)
         if other is not None:
             self.metrics.skew_ms.append(abs(sent.sent_ns - other) / 1e6)

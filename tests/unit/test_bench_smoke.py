@@ -290,3 +290,23 @@ def test_stall_probe_sees_a_stopped_process(tmp_path: Path) -> None:
     stalls = json.loads(out.read_text())["stalls"]
     longest = max(late for _, late in stalls) / 1e6
     assert 150.0 < longest < 1000.0, stalls
+
+
+def test_clear_of_stalls_leaves_out_the_frames_in_flight(pipeline: ModuleType) -> None:
+    """A set-point whose frame was in flight during a stall (or arrived within 5 ms after it)
+    is left out, in on- and off-blocks alike; the others stay."""
+    sc = pipeline.Scenario("120-ab", 120.0, "sinusoid", 1.0, 8.0, interleave_s=2.0)
+    ms = 1_000_000
+    # block 0 (on): sent at 10, 20, 30 ms, each 1 ms after its frame; block 1 (off): 110, 120.
+    res = pipeline.RunResult(
+        sc,
+        blocks_on=[[1.0, 1.0, 1.0]],
+        blocks_off=[[1.0, 2.0]],
+        block_spans=[(True, 0, 100 * ms), (False, 100 * ms, 200 * ms)],
+        block_sent_ns=[[10 * ms, 20 * ms, 30 * ms], [110 * ms, 120 * ms]],
+        stall_spans_ns=[(19 * ms + 500_000, 19 * ms + 900_000), (112 * ms, 114 * ms)],
+    )
+    on, off = pipeline._clear_of_stalls(res)
+    # 20 ms: in flight 19-20 ms, hit. 30 ms: frame at 29 ms, stall ended 19.9: clear.
+    # 120 ms: frame at 118 ms, within 5 ms after the stall that ended at 114 ms: hit.
+    assert on == [[1.0, 1.0]] and off == [[1.0]]
