@@ -61,12 +61,6 @@ log = get_logger("teleop.service")
 GIL_SWITCH_INTERVAL_S = 0.0002
 
 
-def _native_priority(priority: int) -> int:
-    """ur_rtde's receive threads run one step above the daemon's own (0 stays 0): they hold
-    no GIL and deliver what the writers wait for (teleop.realtime.adopt_new_native_threads)."""
-    return min(99, priority + 1) if priority > 0 else 0
-
-
 def build_driver(arm: ArmName, settings: ArmSettings, rt_priority: int = 0) -> ArmDriver:
     """The driver named by ``arms.<arm>.backend`` (``rt_priority``: for ur_rtde's threads)."""
     if settings.backend == "sim":
@@ -187,8 +181,7 @@ class Service:
         self.engine: Engine = build_engine(settings, self.calibrations)
         self._priority = settings.loop.realtime_priority
         self._drivers = drivers or {
-            arm: build_driver(arm, getattr(settings.arms, arm), _native_priority(self._priority))
-            for arm in ARM_NAMES
+            arm: build_driver(arm, getattr(settings.arms, arm), self._priority) for arm in ARM_NAMES
         }
         self._grippers = (
             grippers
