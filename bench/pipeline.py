@@ -30,9 +30,19 @@ Scenarios (durations of the measured window after a warm-up: full run, ``quick``
   - at 1000 Hz: RSS of this process after the warm-up and after 5 min (quick 20 s), and the
     garbage collector's pauses over the run.
 * ``120-norec``: the 120 Hz run again with recording off, right after ``120``: control-loop
-  latency and CPU with and without the recorder, side by side (the recording's cost); the
-  full run then repeats the recording-on run (``120-rec2``), so the cost is taken against the
-  mean of two on-runs and their difference shows the run-to-run noise.
+  latency and CPU with and without the recorder in separate runs; the full run then repeats
+  the recording-on run (``120-rec2``), whose difference from ``120`` shows the run-to-run
+  noise (0.14-0.4 ms on the p99 here, more than the 0.1 ms to be resolved).
+* ``120-ab``: the recording's cost, judged. One 120 Hz run (80 s, quick 16 s) with recording
+  toggled in 2 s blocks in ABBA order (`_interleave_recording`; the first 0.25 s of each block
+  left out), so both conditions share the simulators, the machine's drift and its stalls. The
+  cost is the p99 of the pooled on-blocks minus that of the off-blocks, with a 95 % interval
+  from resampling whole blocks and an A/A figure (alternate blocks of one kind against each
+  other); then again without the set-points a machine stall hit, in both kinds of block.
+* Every scenario runs `bench.stall_probe` beside it: a process at real-time priority 50 (above
+  the daemon's 20) sleeping 5 ms at a time. A wake-up more than 2 ms late is a stall of the
+  machine (kernel or hypervisor), not of the daemon; the rows count them per window, so a
+  latency maximum can be laid against them.
 * ``ours``/``paper`` (``jabs``) and ``ours-sweep``/``paper-sweep`` (``sweep``): the same input
   at 60 Hz (the paper's Leap rate) with the shipped settings and with the paper's pipeline
   (5-sample moving average; set-points at 10 Hz). The toolkit (`load_session` + `analyze`)
@@ -57,7 +67,7 @@ the same ``python -m bench`` run.
 
 Run: ``python -m bench.pipeline [--quick] [--only KEY,...] [--keep DIR]
 [--realtime-priority N]`` with keys ``idle``, ``60``, ``120``, ``120-norec``, ``120-rec2`` (full
-run only), ``1000``, ``ours``, ``paper``, ``ours-sweep``, ``paper-sweep``.
+run only), ``120-ab``, ``1000``, ``ours``, ``paper``, ``ours-sweep``, ``paper-sweep``.
 """
 
 from __future__ import annotations

@@ -7,8 +7,11 @@ same: run its threads with real-time priority.
 
 Every thread that takes the GIL gets the same priority (the event loop, both arm writers, the
 recorder); a normal-priority thread holding the GIL while preempted would otherwise make the
-real-time ones wait for it (priority inversion). The policy carries ``SCHED_RESET_ON_FORK`` so
-processes the daemon starts (the simulators of ``teleop demo``) run at normal priority.
+real-time ones wait for it (priority inversion). ur_rtde's own receive threads take no GIL;
+`adopt_new_native_threads` can raise them too, but the daemon leaves them at normal priority
+(at real-time priority their polling cost more than it gained, see BENCHMARKS.md). The
+policy carries ``SCHED_RESET_ON_FORK`` so processes the daemon starts (the simulators of
+``teleop demo``) run at normal priority.
 
 Without the permission (``CAP_SYS_NICE``, or ``ulimit -r`` / ``RLIMIT_RTPRIO``) or off Linux
 the call reports why and the daemon runs at normal priority. All our threads sleep between
@@ -97,6 +100,45 @@ def normal_priority() -> Iterator[None]:
         yield
     finally:
         os.sched_setscheduler(0, policy, param)
+
+
+def _task_ids() -> set[int]:
+    try:
+        return {int(name) for name in os.listdir("/proc/self/task")}
+    except OSError:  # not Linux
+        return set()
+
+
+def native_thread_ids() -> set[int]:
+    """Thread ids of this process that Python's ``threading`` did not start (a C++ library's
+    own threads, such as ur_rtde's receive threads); empty off Linux."""
+    return _task_ids() - {t.native_id for t in threading.enumerate() if t.native_id is not None}
+
+
+@contextmanager
+def adopt_new_native_threads(priority: int) -> Iterator[set[int]]:
+    """Give the native threads a block starts ``SCHED_FIFO`` at ``priority`` (0: leave them).
+
+    ur_rtde takes an ``rt_priority`` argument but 1.6.5 leaves its receive threads at normal
+    priority; this makes the argument do what it says. Yields the set of adopted thread ids,
+    filled at the end of the block. A thread another block starts meanwhile is adopted too (the same
+    priority for every driver: harmless).
+    """
+    before = _task_ids()
+    adopted: set[int] = set()
+    try:
+        yield adopted
+    finally:
+        adopted.update(native_thread_ids() - before)
+        if priority > 0:
+            policy = getattr(os, "SCHED_FIFO", 1) | getattr(os, "SCHED_RESET_ON_FORK", 0)
+            for tid in adopted:
+                try:
+                    os.sched_setscheduler(tid, policy, os.sched_param(priority))
+                except OSError as exc:  # gone already, or no permission: say so once
+                    if not _warned.is_set():
+                        _warned.set()
+                        log.info("real-time priority not set", thread=tid, reason=str(exc))
 
 
 def thread_priority() -> tuple[str, int]:

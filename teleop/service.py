@@ -181,7 +181,11 @@ class Service:
         self.engine: Engine = build_engine(settings, self.calibrations)
         self._priority = settings.loop.realtime_priority
         self._drivers = drivers or {
-            arm: build_driver(arm, getattr(settings.arms, arm), self._priority) for arm in ARM_NAMES
+            # ur_rtde's receive threads stay at normal priority: at real-time priority their
+            # polling (no timer slack) took the daemon from 52 to 82 % of a core and the
+            # latency p50 from 0.7 to 1.9 ms at 120 Hz (BENCHMARKS.md).
+            arm: build_driver(arm, getattr(settings.arms, arm), 0)
+            for arm in ARM_NAMES
         }
         self._grippers = (
             grippers

@@ -25,7 +25,8 @@ calls that wait for the controller's reply -- connecting, ``setWatchdog``, ``ser
 writers (a halt stops both arms) starved everything else for 950 ms. ``servoL``, ``kickWatchdog``
 and the telemetry getters return at once and stay real-time, except the first command after
 a waiting one, which ur_rtde holds until the controller has finished the previous one (26 ms
-measured at real-time priority against 4.6 ms at normal).
+measured at real-time priority against 4.6 ms at normal). ur_rtde's receive threads get
+``rt_priority`` (0, the daemon's choice, leaves them at normal priority).
 
 Watchdog: the first :meth:`servo` after each ``connect()`` (or ``recover()``) arms the
 controller-side RTDE watchdog (``setWatchdog``) at ``watchdog_min_hz``, and it stays armed while
@@ -64,7 +65,7 @@ from teleop.errors import (
     RemoteControlError,
 )
 from teleop.frames import Pose
-from teleop.realtime import normal_priority
+from teleop.realtime import adopt_new_native_threads, normal_priority
 
 log = logging.getLogger("teleop.arms.ur")
 P = ParamSpec("P")
@@ -145,8 +146,10 @@ class URDriver:
       ``init_period``/``wait_period`` pace the writer at; the receive interface streams at
       ``min(frequency, receive_hz)``;
     * ``receive_hz`` (Hz, default 125): the telemetry rate of the receive interface;
-    * ``rt_priority`` (0..99, default 0 = leave it to ur_rtde): the real-time priority
-      ur_rtde gives its receive threads;
+    * ``rt_priority`` (0..99, default 0 = leave them alone): the ``SCHED_FIFO`` priority of
+      ur_rtde's receive threads. ur_rtde 1.6.5 takes the argument but leaves its threads at
+      normal priority, so the driver sets it on the threads each connect starts (the daemon
+      passes 0: their polling at real-time priority cost more than it gained);
     * ``lookahead`` (s, 0.03..0.2, default 0.1) and ``gain`` (100..2000, default 300): the
       servoL smoothing parameters;
     * ``watchdog_min_hz`` (Hz, default 20): the controller stops the program when no servo or
@@ -228,38 +231,41 @@ class URDriver:
         import rtde_control
         import rtde_receive
 
-        if self._control is None:
-            try:
-                self._control = rtde_control.RTDEControlInterface(
-                    self.host,
-                    self.frequency,
-                    rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT,
-                    50002,
-                    self.rt_priority,
-                )
-            except RuntimeError as exc:
-                raise classify_runtime_error(self.name, self.host, exc) from exc
-        elif not self._control.isConnected():
-            self._reconnect(self._control, "control")
-        if self._receive is None:
-            try:
-                self._receive = rtde_receive.RTDEReceiveInterface(
-                    self.host,
-                    self.receive_frequency,
-                    TELEMETRY_VARIABLES,
-                    False,
-                    False,
-                    self.rt_priority,
-                )
-            except RuntimeError as exc:
-                _quietly(self._control.disconnect)
-                raise classify_runtime_error(self.name, self.host, exc) from exc
-        elif not self._receive.isConnected():
-            try:
-                self._reconnect(self._receive, "receive")
-            except ArmError:
-                _quietly(self._control.disconnect)
-                raise
+        # ur_rtde's receive threads (started here, or anew by reconnect) get rt_priority:
+        # see teleop.realtime.adopt_new_native_threads.
+        with adopt_new_native_threads(self.rt_priority):
+            if self._control is None:
+                try:
+                    self._control = rtde_control.RTDEControlInterface(
+                        self.host,
+                        self.frequency,
+                        rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT,
+                        50002,
+                        self.rt_priority,
+                    )
+                except RuntimeError as exc:
+                    raise classify_runtime_error(self.name, self.host, exc) from exc
+            elif not self._control.isConnected():
+                self._reconnect(self._control, "control")
+            if self._receive is None:
+                try:
+                    self._receive = rtde_receive.RTDEReceiveInterface(
+                        self.host,
+                        self.receive_frequency,
+                        TELEMETRY_VARIABLES,
+                        False,
+                        False,
+                        self.rt_priority,
+                    )
+                except RuntimeError as exc:
+                    _quietly(self._control.disconnect)
+                    raise classify_runtime_error(self.name, self.host, exc) from exc
+            elif not self._receive.isConnected():
+                try:
+                    self._reconnect(self._receive, "receive")
+                except ArmError:
+                    _quietly(self._control.disconnect)
+                    raise
         self._connected = True
         self._servo_since_kick = False
         self._watchdog_armed = False

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import signal
 import threading
 import time
@@ -26,6 +27,7 @@ from teleop.errors import (
     RemoteControlError,
 )
 from teleop.frames import Pose
+from teleop.realtime import native_thread_ids
 
 pytestmark = pytest.mark.integration
 
@@ -123,6 +125,48 @@ def test_both_arms_servo_a_sinusoid_for_10_s(tmp_path: Path) -> None:
         error = np.linalg.norm(commanded - actual, axis=1)
         assert float(np.max(commanded[:, 0]) - np.min(commanded[:, 0])) > 0.045
         assert float(error.max()) < 0.002, f"{name}: max tracking error {error.max() * 1e3:.2f} mm"
+
+
+def _fifo_allowed() -> bool:
+    def probe(out: list[bool]) -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            out.append(True)
+        except (AttributeError, OSError):
+            out.append(False)
+
+    result: list[bool] = []
+    thread = threading.Thread(target=probe, args=(result,))
+    thread.start()
+    thread.join(5.0)
+    return bool(result and result[0])
+
+
+def test_ur_rtde_threads_get_the_requested_real_time_priority() -> None:
+    """ur_rtde ignores its rt_priority argument: the driver puts the receive threads each
+    connect starts (and a reconnect starts anew) at SCHED_FIFO rt_priority itself."""
+    if not _fifo_allowed():
+        pytest.skip("no permission for real-time priority here")
+    with start_ur_sim("127.0.4.7"):
+        driver = URDriver("left", "127.0.4.7", rt_priority=7)
+        try:
+            before = native_thread_ids()
+            driver.connect()
+            started = native_thread_ids() - before
+            assert len(started) >= 2, started  # control and receive interfaces' threads
+            for tid in started:
+                assert os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
+                assert os.sched_getparam(tid).sched_priority == 7
+            driver.disconnect()
+            before = native_thread_ids()
+            driver.connect()
+            again = native_thread_ids() - before
+            assert again, "reconnect started no thread (nothing to check)"
+            for tid in again:
+                assert os.sched_getparam(tid).sched_priority == 7
+        finally:
+            driver.disconnect()
 
 
 def test_servo_stop_brings_the_arm_to_rest() -> None:
