@@ -134,6 +134,7 @@ CONTROLLER_HZ = 500.0
 RSS_SLOPE_MB_PER_MIN = 1.0
 RECORDING_COST_P99_MS = 0.1
 FAILED: dict[str, str] = {}  # scenario key -> why it failed (this run)
+RETRIED: dict[str, str] = {}  # scenario key -> the safety transitions of its first attempt
 # ``--realtime-priority N``: run the daemon with loop.realtime_priority = N instead of the
 # shipped default (A/B comparisons; 0 = normal scheduling).
 REALTIME_PRIORITY: int | None = None
@@ -1437,17 +1438,24 @@ def run_all(
             workdir.mkdir(exist_ok=True)
             hosts = ADDRESS_PAIRS[index % len(ADDRESS_PAIRS)]
             total = sc.warmup_s + sc.window_s + sc.hold_s + 2 * sc.probe_s
-            progress(f"pipeline {sc.key}: {sc.motion} @{sc.rate_hz:g} Hz, ~{total:.0f} s")
-            t0 = time.monotonic()
-            try:
-                res = run_scenario(sc, hosts, workdir)
-            except Exception as exc:  # one failed scenario must not cost the other rows
-                progress(f"  {sc.key} FAILED after {time.monotonic() - t0:.0f} s: {exc}")
+            for attempt in (1, 2):
+                progress(f"pipeline {sc.key}: {sc.motion} @{sc.rate_hz:g} Hz, ~{total:.0f} s")
+                t0 = time.monotonic()
+                try:
+                    res = run_scenario(sc, hosts, workdir)
+                except Exception as exc:  # one failed scenario must not cost the other rows
+                    progress(f"  {sc.key} FAILED after {time.monotonic() - t0:.0f} s: {exc}")
+                    _show_log_tail(workdir / "daemon.log")
+                    FAILED[sc.key] = str(exc)
+                    break
+                progress(f"  {sc.key} done in {time.monotonic() - t0:.0f} s: {_describe(res)}")
+                results[sc.key] = res
+                if not res.safety_causes or attempt == 2 or sc.hold_s:
+                    break  # (the 5-minute RSS run is not repeated: the full run must fit 15 min)
+                # A halt cuts the window short; run it once more, and say so in the table.
+                RETRIED[sc.key] = "; ".join(res.safety_causes)
+                progress(f"  {sc.key}: the arms left RUN in the window; running it once more")
                 _show_log_tail(workdir / "daemon.log")
-                FAILED[sc.key] = str(exc)
-                continue
-            progress(f"  {sc.key} done in {time.monotonic() - t0:.0f} s: {_describe(res)}")
-            results[sc.key] = res
     finally:
         if keep is None:
             shutil.rmtree(root, ignore_errors=True)
@@ -1466,16 +1474,23 @@ def _show_log_tail(path: Path, lines: int = 15) -> None:
 
 
 def _failure_rows() -> list[Row]:
-    return [
+    failed = [
         row(f"scenario {key} failed", reason, "", goal="(see stderr)")
         | {"ok": False}  # a failed run is a miss, whatever it would have measured
         for key, reason in FAILED.items()
     ]
+    retried = [
+        row(f"scenario {key}: first run left RUN and was run again", reason, "", goal="(stderr)")
+        | {"ok": False}  # counted as a miss: the halt happened
+        for key, reason in RETRIED.items()
+    ]
+    return failed + retried
 
 
 def run(quick: bool) -> list[dict[str, object]]:
     """Rows ``{"name", "value", "unit", "goal", "ok"}`` (see the module docstring)."""
     FAILED.clear()
+    RETRIED.clear()
     return rows_for(run_all(quick), quick) + _failure_rows()
 
 
@@ -1492,6 +1507,7 @@ def main(argv: list[str] | None = None) -> int:
     if "--realtime-priority" in args:
         REALTIME_PRIORITY = int(args[args.index("--realtime-priority") + 1])
     FAILED.clear()
+    RETRIED.clear()
     rows = rows_for(run_all(quick, only, keep), quick) + _failure_rows()
     for r in rows:
         mark = {True: "ok  ", False: "MISS", None: "    "}[r["ok"]]  # type: ignore[index]
