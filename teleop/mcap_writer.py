@@ -8,7 +8,8 @@ packs each message record with a single ``struct.pack``:
 - schemas, channels and metadata records go straight into the data section (outside chunks),
   so a reader of a file cut short by a crash knows every channel of every chunk it can read;
 - messages are collected into chunks (optionally zstd-compressed) with their uncompressed CRC;
-- no per-chunk message indexes (the recorder's readers always scan whole files);
+  each chunk is followed by its message index records (one per channel), which indexed readers
+  such as Foxglove's require; they are written with the chunk and not kept afterwards;
 - ``finish`` writes the data-end record with the data-section CRC, the summary section
   (schemas, channels, statistics, chunk indexes, metadata indexes), the summary offsets and the
   footer with the summary CRC.
@@ -35,6 +36,7 @@ _SCHEMA: Final = 0x03
 _CHANNEL: Final = 0x04
 _MESSAGE: Final = 0x05
 _CHUNK: Final = 0x06
+_MESSAGE_INDEX: Final = 0x07
 _CHUNK_INDEX: Final = 0x08
 _STATISTICS: Final = 0x0B
 _METADATA: Final = 0x0C
@@ -96,6 +98,8 @@ class McapWriter:
         self._chunk_start = 0  # log time range of the open chunk
         self._chunk_end = 0
         self._chunk_indexes: list[bytes] = []
+        # The open chunk's message index: per channel, flat [log_time, offset, ...].
+        self._message_index: dict[int, list[int]] = {}
         self._metadata_indexes: list[bytes] = []
         self._message_count = 0
         self._channel_counts: dict[int, int] = {}
@@ -156,6 +160,10 @@ class McapWriter:
             raise ValueError(f"unknown channel id {channel_id}")
         self._channel_counts[channel_id] = count + 1
         chunk = self._chunk
+        entries = self._message_index.get(channel_id)
+        if entries is None:
+            entries = self._message_index[channel_id] = []
+        entries += (log_time, len(chunk))
         if not chunk:
             self._chunk_start = self._chunk_end = log_time
         elif log_time < self._chunk_start:
@@ -196,10 +204,21 @@ class McapWriter:
         self._write(record_head)
         self._write(payload)
         length = self._offset - start
+        # One message index record per channel right after the chunk: indexed readers
+        # (Foxglove's @mcap/core) refuse a chunk with messages but no message indexes.
+        offsets = bytearray()
+        index_start = self._offset
+        for channel_id, flat in sorted(self._message_index.items()):
+            pairs = sorted(zip(flat[0::2], flat[1::2], strict=True))
+            body = struct.pack(f"<{2 * len(pairs)}Q", *(v for pair in pairs for v in pair))
+            offsets += struct.pack("<HQ", channel_id, self._offset)
+            self._write(_record(_MESSAGE_INDEX, struct.pack("<HI", channel_id, len(body)) + body))
+        self._message_index.clear()
         self._chunk_indexes.append(
             struct.pack("<QQQQ", self._chunk_start, self._chunk_end, start, length)
-            + struct.pack("<I", 0)  # no message index offsets
-            + struct.pack("<Q", 0)  # message index length
+            + struct.pack("<I", len(offsets))
+            + bytes(offsets)
+            + struct.pack("<Q", self._offset - index_start)
             + _string(compression)
             + struct.pack("<QQ", len(payload), len(records))
         )

@@ -15,10 +15,10 @@ about half a second of data is lost. :func:`teleop.toolkit.session.load_session`
 file and flags it as truncated. A normal :meth:`Recorder.close` writes the summary section
 (schemas, channels, statistics, chunk indexes) and the footer.
 
-Memory: the MCAP writer keeps one index entry per chunk in memory until the summary is written.
-Per-chunk *message* indexes (one record per channel per chunk) are not written: readers then
-scan whole chunks, which costs them nothing for a session log that is always read in full, and
-the writer's memory stays flat (at 1 kHz input with message indexes it grew ~1.2 MiB/min).
+Memory: the MCAP writer (`teleop.mcap_writer`) keeps one index entry per chunk (about 250
+bytes) in memory until the summary is written, about 30 kB per minute at 1 kHz input. Each
+chunk's message index records (which Foxglove's indexed reader requires) are written right
+after the chunk and not kept.
 
 Time: every message's MCAP ``log_time`` (and ``publish_time``) is ``clock.offset_ns +
 monotonic_ns`` where the offset ``time.time_ns() - time.monotonic_ns()`` is captured once per

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import struct
 
 import pytest
 import zstandard
@@ -18,6 +19,7 @@ from mcap.records import (
     DataEnd,
     Footer,
     Header,
+    MessageIndex,
     Metadata,
     MetadataIndex,
     Schema,
@@ -134,6 +136,38 @@ def test_summary_offsets_and_chunk_indexes_point_at_their_records() -> None:
     metadata_index = next(r for r in records if isinstance(r, MetadataIndex))
     meta = _records_in(data[metadata_index.offset : metadata_index.offset + metadata_index.length])
     assert len(meta) == 1 and isinstance(meta[0], Metadata) and meta[0].name == "teleop"
+
+
+@pytest.mark.parametrize("compress", ["none", "zstd"])
+def test_message_indexes_point_at_their_messages(compress: str) -> None:
+    """Each chunk's index names one message index record per channel; every entry of it
+    points at a message record of that channel and log time inside the chunk, and together
+    they cover every message once (Foxglove's indexed reader needs them)."""
+    data = _write(_MESSAGES, chunk_size=2048, compress=compress)
+    records = list(StreamReader(io.BytesIO(data), emit_chunks=True).records)
+    indexes = [r for r in records if isinstance(r, ChunkIndex)]
+    seen = 0
+    for index in indexes:
+        chunk = _records_in(
+            data[index.chunk_start_offset : index.chunk_start_offset + index.chunk_length]
+        )[0]
+        assert isinstance(chunk, Chunk)
+        raw = chunk.data if compress == "none" else zstandard.decompress(chunk.data)
+        assert index.message_index_offsets and index.message_index_length > 0
+        span = index.message_index_length
+        first = min(index.message_index_offsets.values())
+        assert first == index.chunk_start_offset + index.chunk_length
+        for channel_id, offset in index.message_index_offsets.items():
+            (message_index,) = _records_in(data[offset : first + span])[:1]
+            assert isinstance(message_index, MessageIndex)
+            assert message_index.channel_id == channel_id
+            times = [t for t, _ in message_index.records]
+            assert times == sorted(times)
+            for log_time, at in message_index.records:
+                opcode, _length, channel, _seq, t = struct.unpack_from("<BQHIQ", raw, at)
+                assert (opcode, channel, t) == (0x05, channel_id, log_time)
+                seen += 1
+    assert seen == len(_MESSAGES)
 
 
 def test_a_file_cut_after_any_chunk_reads_up_to_that_chunk() -> None:
