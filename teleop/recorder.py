@@ -632,6 +632,12 @@ class Recorder:
             raise ValueError(f"chunk_size must be >= 1024 bytes, got {chunk_size}")
         if flush_interval_s <= 0:
             raise ValueError(f"flush_interval_s must be > 0, got {flush_interval_s}")
+        if not wake_interval_s > 0:
+            raise ValueError(f"wake_interval_s must be > 0, got {wake_interval_s}")
+        if not (cycle_delay_s >= 0 and min_cycle_s >= 0):
+            raise ValueError(
+                f"cycle_delay_s and min_cycle_s must be >= 0, got {cycle_delay_s}, {min_cycle_s}"
+            )
         self.path = Path(path)
         self.clock = clock if clock is not None else SessionClock()
         self._queue_size = queue_size

@@ -447,3 +447,13 @@ def test_frame_clock_predicts_the_quiet_point(
     assert wake is not None and t <= wake <= max(t, slot + d) + p + 1
     k = (wake - slot - d) / p
     assert abs(k - round(k)) < 1e-6 * max(1.0, k) + 2 / p
+
+
+def test_bad_scheduling_parameters_are_refused(tmp_path: Path) -> None:
+    """A zero wake interval or a negative frame delay is refused with the parameter named."""
+    with pytest.raises(ValueError, match="wake_interval_s"):
+        Recorder(tmp_path / "a.mcap", wake_interval_s=0.0)
+    with pytest.raises(ValueError, match="cycle_delay_s"):
+        Recorder(tmp_path / "a.mcap", cycle_delay_s=-0.001)
+    with pytest.raises(ValueError, match="min_cycle_s"):
+        Recorder(tmp_path / "a.mcap", min_cycle_s=float("nan"))
