@@ -138,6 +138,8 @@ class McapWriter:
         if not 0 <= schema_id <= len(self._schemas):
             raise ValueError(f"unknown schema id {schema_id}")
         channel_id = len(self._channels) + 1
+        if channel_id > 0xFFFF:
+            raise ValueError("an MCAP file holds at most 65 535 channels")
         content = struct.pack("<HH", channel_id, schema_id) + _string(topic)
         content += _string(message_encoding) + _string_map(metadata or {})
         self._channels.append(content)
@@ -154,10 +156,21 @@ class McapWriter:
     def add_message(
         self, channel_id: int, sequence: int, log_time: int, publish_time: int, data: bytes
     ) -> None:
-        """Append one message to the open chunk; the chunk closes when it reaches chunk_size."""
+        """Append one message to the open chunk; the chunk closes when it reaches chunk_size.
+
+        Raises ValueError for an unknown channel and struct.error for a time outside
+        0..2**64 - 1 ns, before anything of the message is kept."""
         count = self._channel_counts.get(channel_id)
         if count is None:
             raise ValueError(f"unknown channel id {channel_id}")
+        head = _MESSAGE_HEAD.pack(
+            _MESSAGE,
+            _MESSAGE_FIXED + len(data),
+            channel_id,
+            sequence & 0xFFFFFFFF,
+            log_time,
+            publish_time,
+        )
         self._channel_counts[channel_id] = count + 1
         chunk = self._chunk
         entries = self._message_index.get(channel_id)
@@ -170,14 +183,7 @@ class McapWriter:
             self._chunk_start = log_time
         elif log_time > self._chunk_end:
             self._chunk_end = log_time
-        chunk += _MESSAGE_HEAD.pack(
-            _MESSAGE,
-            _MESSAGE_FIXED + len(data),
-            channel_id,
-            sequence & 0xFFFFFFFF,
-            log_time,
-            publish_time,
-        )
+        chunk += head
         chunk += data
         self._message_count += 1
         if len(chunk) >= self._chunk_size:

@@ -41,6 +41,7 @@ import itertools
 import json
 import math
 import os
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -894,11 +895,17 @@ class Recorder:
         data = self._encode(payload)
         if data is None:
             return
-        channel_id = self._channel(writer, topic)
-        sequence = self._sequence[channel_id]
+        try:
+            channel_id = self._channel(writer, topic)
+            sequence = self._sequence[channel_id]
+            t = self.clock.to_wall_ns(log_time_ns)
+            writer.add_message(channel_id, sequence, t, t, data)
+        except (ValueError, TypeError, OverflowError, struct.error):
+            # A log time outside 0..2**64 ns, a non-integer time, or more than 65 535 topics:
+            # this message cannot be written; the recording goes on.
+            self._failed += 1
+            return
         self._sequence[channel_id] = sequence + 1
-        t = self.clock.to_wall_ns(log_time_ns)
-        writer.add_message(channel_id, sequence, t, t, data)
         self._written += 1
 
     def _write_item(self, writer: McapWriter, item: _Item) -> None:

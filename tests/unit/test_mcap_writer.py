@@ -241,3 +241,25 @@ def test_any_messages_round_trip(
         assert summary.statistics.message_end_time == max(times)
         for index in summary.chunk_indexes:
             assert index.message_start_time <= index.message_end_time
+
+
+def test_a_refused_message_leaves_no_trace() -> None:
+    """A time outside 0..2**64-1 raises before anything is kept: the file stays valid and
+    holds exactly the good messages."""
+    sink = io.BytesIO()
+    writer = McapWriter(sink)
+    writer.start()
+    channel = writer.add_channel("/a", "json", 0)
+    writer.add_message(channel, 0, 10, 10, b"{}")
+    with pytest.raises(struct.error):
+        writer.add_message(channel, 1, -1, -1, b"{}")
+    with pytest.raises(struct.error):
+        writer.add_message(channel, 1, 2**64, 0, b"{}")
+    writer.add_message(channel, 1, 20, 20, b"{}")
+    writer.finish()
+    reader = make_reader(io.BytesIO(sink.getvalue()), validate_crcs=True)
+    assert [m.log_time for _, _, m in reader.iter_messages()] == [10, 20]
+    summary = reader.get_summary()
+    assert summary is not None and summary.statistics is not None
+    assert summary.statistics.message_count == 2
+    assert summary.statistics.message_end_time == 20

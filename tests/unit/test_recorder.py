@@ -457,3 +457,18 @@ def test_bad_scheduling_parameters_are_refused(tmp_path: Path) -> None:
         Recorder(tmp_path / "a.mcap", cycle_delay_s=-0.001)
     with pytest.raises(ValueError, match="min_cycle_s"):
         Recorder(tmp_path / "a.mcap", min_cycle_s=float("nan"))
+
+
+def test_unwritable_log_times_are_counted_and_recording_goes_on(tmp_path: Path) -> None:
+    """A negative, huge or non-integer log time fails that message only."""
+    path = tmp_path / "t.mcap"
+    clock = SessionClock(offset_ns=0)
+    rec = Recorder(path, clock=clock)
+    rec.start()
+    rec.record("/stats", {"i": 1}, log_time_ns=-5)
+    rec.record("/stats", {"i": 2}, log_time_ns=2**70)
+    rec.record("/stats", {"i": 3}, log_time_ns="soon")  # type: ignore[arg-type]
+    rec.record("/stats", {"i": 4}, log_time_ns=1_000)
+    stats = rec.close()
+    assert stats.error is None and stats.failed == 3
+    assert [p["i"] for topic, _, p in iter_messages(path) if topic == "/stats"] == [4]
