@@ -194,6 +194,18 @@ def scenarios(quick: bool) -> list[Scenario]:
     ]
 
 
+@dataclass(frozen=True)
+class Block:
+    """One block of the interleaved run: recording on or off, when it was measured, and its
+    set-points' latencies with their send times (entry by entry; empty when not known)."""
+
+    on: bool
+    start_ns: int
+    end_ns: int
+    latency_ms: list[float]
+    sent_ns: list[int] = field(default_factory=list)
+
+
 @dataclass
 class RunResult:
     """What one scenario measured."""
@@ -229,21 +241,22 @@ class RunResult:
     gc_pauses_ms: dict[int, list[float]] = field(default_factory=dict)
     chunks_per_min: float = math.nan
     load: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    blocks_on: list[list[float]] = field(default_factory=list)  # latencies per on-block
-    block_spans: list[tuple[bool, int, int]] = field(default_factory=list)  # (on, t0, t1) ns
-    block_sent_ns: list[list[int]] = field(default_factory=list)  # per block, as its latencies
-    stall_spans_ns: list[tuple[int, int]] = field(default_factory=list)  # machine stalls
-
-    def blocks_on_off_order(self) -> list[list[float]]:
-        """The blocks' latencies in the order they ran (block_spans' order)."""
-        it = {True: iter(self.blocks_on), False: iter(self.blocks_off)}
-        return [next(it[on]) for on, _, _ in self.block_spans]
-
+    blocks: list[Block] = field(default_factory=list)  # the interleaved run's, in order
     safety_causes: list[str] = field(default_factory=list)  # transitions in the window
     stalls_ms: list[float] = field(default_factory=list)  # machine stalls in the window
+    stall_spans_ns: list[tuple[int, int]] = field(default_factory=list)  # all, (begin, end)
     stall_probe_priority: int = 0
     stalls_in_blocks: dict[bool, int] = field(default_factory=dict)  # > 5 ms, on/off blocks
-    blocks_off: list[list[float]] = field(default_factory=list)
+
+    @property
+    def blocks_on(self) -> list[list[float]]:
+        """The latencies of each recording-on block."""
+        return [b.latency_ms for b in self.blocks if b.on]
+
+    @property
+    def blocks_off(self) -> list[list[float]]:
+        """The latencies of each recording-off block."""
+        return [b.latency_ms for b in self.blocks if not b.on]
 
 
 # -- the paper's 10 Hz packetisation -----------------------------------------------------------
@@ -350,14 +363,13 @@ async def _interleave_recording(
             sp0 = {a: m.setpoints[a] for a in ARM_NAMES}
             start_ns = time.monotonic_ns()
             await asyncio.sleep(sc.interleave_s - BLOCK_SETTLE_S)
-            res.block_spans.append((on, start_ns, time.monotonic_ns()))
+            end_ns = time.monotonic_ns()
             block: list[float] = []
             sent: list[int] = []
             for a in ARM_NAMES:
                 block += _tail(list(m.latency_ms[a]), m.setpoints[a] - sp0[a])
                 sent += [int(v) for v in _tail(list(m.sent_ns[a]), m.setpoints[a] - sp0[a])]
-            (res.blocks_on if on else res.blocks_off).append(block)
-            res.block_sent_ns.append(sent)
+            res.blocks.append(Block(on, start_ns, end_ns, block, sent))
             if task.done():
                 raise RuntimeError("the daemon stopped during the measurement")
     finally:
@@ -569,7 +581,8 @@ def run_scenario(sc: Scenario, hosts: Sequence[str], workdir: Path) -> RunResult
             on: sum(
                 1
                 for t, late in probe.stalls
-                if late > 5_000_000 and any(o == on and a <= t < b for o, a, b in res.block_spans)
+                if late > 5_000_000
+                and any(b.on == on and b.start_ns <= t < b.end_ns for b in res.blocks)
             )
             for on in (True, False)
         }
@@ -1191,16 +1204,14 @@ def _clear_of_stalls(res: RunResult) -> tuple[list[list[float]], list[list[float
     either kind of block by chance; leaving them out of both takes their noise out."""
     spans = np.array(res.stall_spans_ns or [(0, 0)], dtype=np.int64)
     kept: dict[bool, list[list[float]]] = {True: [], False: []}
-    for (on, _, _), lat, sent in zip(
-        res.block_spans, res.blocks_on_off_order(), res.block_sent_ns, strict=True
-    ):
-        lat_a = np.asarray(lat, dtype=np.float64)
-        sent_a = np.asarray(sent, dtype=np.int64)
+    for block in res.blocks:
+        lat_a = np.asarray(block.latency_ms, dtype=np.float64)
+        sent_a = np.asarray(block.sent_ns, dtype=np.int64)
         received = sent_a - (lat_a * 1e6).astype(np.int64)
         hit = np.zeros(lat_a.size, dtype=bool)
         for begin, end in spans:
             hit |= (received < end + STALL_REACH_NS) & (sent_a > begin)
-        kept[on].append(lat_a[~hit].tolist())
+        kept[block.on].append(lat_a[~hit].tolist())
     return kept[True], kept[False]
 
 
@@ -1269,7 +1280,7 @@ def _interleaved_rows(results: dict[str, RunResult]) -> list[Row]:
             goal=f"(in off blocks: {res.stalls_in_blocks.get(False, 0)})",
         ),
     ]
-    if len(res.block_sent_ns) == len(res.block_spans) == len(on) + len(off):
+    if all(len(b.sent_ns) == len(b.latency_ms) for b in res.blocks):
         clear_on, clear_off = _clear_of_stalls(res)
         if all(clear_on) and all(clear_off):
             c_cost, c_low, c_high, c_noise = _cost_with_interval(clear_on, clear_off)

@@ -241,6 +241,10 @@ def test_paper_packet_clock_slips_one_period_over_the_run(pipeline: ModuleType) 
     assert ticks_nominal - span * rate == pytest.approx(1.0, rel=1e-2)
 
 
+def _alternate(on: list[Any], off: list[Any]) -> list[Any]:
+    return [b for pair in zip(on, off, strict=True) for b in pair]
+
+
 def test_interleaved_rows_measure_a_known_shift(pipeline: ModuleType) -> None:
     """On-blocks whose tail is 0.3 ms slower than the off-blocks' give a cost of 0.3 ms, an
     interval around it, and the judged row fails; equal blocks give ~0 and pass."""
@@ -251,7 +255,11 @@ def test_interleaved_rows_measure_a_known_shift(pipeline: ModuleType) -> None:
 
     def result(on_shift: float) -> Any:
         sc = pipeline.Scenario("120-ab", 120.0, "sinusoid", 1.0, 20.0, interleave_s=2.0)
-        return pipeline.RunResult(sc, blocks_on=blocks(on_shift), blocks_off=blocks(0.0))
+        on, off = blocks(on_shift), blocks(0.0)
+        return pipeline.RunResult(
+            sc,
+            blocks=[pipeline.Block(i % 2 == 0, 0, 0, b) for i, b in enumerate(_alternate(on, off))],
+        )
 
     rows = {r["name"]: r for r in pipeline._interleaved_rows({"120-ab": result(3.0)})}
     cost = rows["recording's cost on latency p99 @120 Hz (interleaved on - off)"]
@@ -300,10 +308,10 @@ def test_clear_of_stalls_leaves_out_the_frames_in_flight(pipeline: ModuleType) -
     # block 0 (on): sent at 10, 20, 30 ms, each 1 ms after its frame; block 1 (off): 110, 120.
     res = pipeline.RunResult(
         sc,
-        blocks_on=[[1.0, 1.0, 1.0]],
-        blocks_off=[[1.0, 2.0]],
-        block_spans=[(True, 0, 100 * ms), (False, 100 * ms, 200 * ms)],
-        block_sent_ns=[[10 * ms, 20 * ms, 30 * ms], [110 * ms, 120 * ms]],
+        blocks=[
+            pipeline.Block(True, 0, 100 * ms, [1.0, 1.0, 1.0], [10 * ms, 20 * ms, 30 * ms]),
+            pipeline.Block(False, 100 * ms, 200 * ms, [1.0, 2.0], [110 * ms, 120 * ms]),
+        ],
         stall_spans_ns=[(19 * ms + 500_000, 19 * ms + 900_000), (112 * ms, 114 * ms)],
     )
     on, off = pipeline._clear_of_stalls(res)
