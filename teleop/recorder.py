@@ -850,15 +850,16 @@ class Recorder:
     def _idle_wait_s(self) -> float:
         """How long to sleep: until the next quiet point between frames (see the class)."""
         now = time.monotonic_ns()
-        earliest = now + self._wake_interval_ns
         wake = self._cycle.quiet_after(
-            earliest - self._wake_interval_ns // 2,
+            now + self._wake_interval_ns // 2,  # batch at least half an interval's messages
             self._cycle_delay_ns,
             stale_ns=4 * self._wake_interval_ns,
             now_ns=now,
             min_period_ns=self._min_cycle_ns,
         )
-        return (earliest if wake is None else wake) / 1e9 - now / 1e9
+        if wake is None:  # no steady frame clock: the plain timer
+            return self._wake_interval_ns / 1e9
+        return (wake - now) / 1e9
 
     def _channel(self, writer: McapWriter, topic: str) -> int:
         channel_id = self._channels.get(topic)

@@ -472,3 +472,19 @@ def test_unwritable_log_times_are_counted_and_recording_goes_on(tmp_path: Path) 
     stats = rec.close()
     assert stats.error is None and stats.failed == 3
     assert [p["i"] for topic, _, p in iter_messages(path) if topic == "/stats"] == [4]
+
+
+def test_idle_writer_sleeps_to_a_quiet_point_between_frames(tmp_path: Path) -> None:
+    """With frames at 120 Hz the idle wait ends 4 ms after a predicted frame, at least 10 ms
+    from now; with no frames it is the plain 20 ms timer."""
+    rec = Recorder(tmp_path / "w.mcap")
+    assert rec._idle_wait_s() == pytest.approx(0.02)
+    period = 8_333_333
+    now = time.monotonic_ns()
+    last = now - 1_000_000  # the newest frame came 1 ms ago
+    for i in range(20):
+        rec._cycle.tick(last - (19 - i) * period)
+    wait_ns = rec._idle_wait_s() * 1e9
+    after_frame = (1_000_000 + wait_ns) % period
+    assert 10_000_000 <= wait_ns <= 10_000_000 + period + 1_000_000
+    assert after_frame == pytest.approx(4_000_000, abs=1_500_000)  # slack for a descheduled test
