@@ -243,10 +243,23 @@ class RunResult:
     load: tuple[float, float, float] = (0.0, 0.0, 0.0)
     blocks: list[Block] = field(default_factory=list)  # the interleaved run's, in order
     safety_causes: list[str] = field(default_factory=list)  # transitions in the window
-    stalls_ms: list[float] = field(default_factory=list)  # machine stalls in the window
     stall_spans_ns: list[tuple[int, int]] = field(default_factory=list)  # all, (begin, end)
     stall_probe_priority: int = 0
-    stalls_in_blocks: dict[bool, int] = field(default_factory=dict)  # > 5 ms, on/off blocks
+
+    @property
+    def stalls_ms(self) -> list[float]:
+        """The machine stalls that ended in the measured window, ms each."""
+        t0, t1 = self.window_ns
+        return [(end - begin) / 1e6 for begin, end in self.stall_spans_ns if t0 <= end < t1]
+
+    def stalls_in_blocks(self, on: bool, over_ns: int = 5_000_000) -> int:
+        """Machine stalls longer than ``over_ns`` that ended in a recording-on (or -off) block."""
+        return sum(
+            1
+            for begin, end in self.stall_spans_ns
+            if end - begin > over_ns
+            and any(b.on == on and b.start_ns <= end < b.end_ns for b in self.blocks)
+        )
 
     @property
     def blocks_on(self) -> list[list[float]]:
@@ -575,17 +588,7 @@ def run_scenario(sc: Scenario, hosts: Sequence[str], workdir: Path) -> RunResult
         res.load = load_average()
         t0_ns, t1_ns = res.window_ns
         res.stall_probe_priority = probe.priority
-        res.stalls_ms = [late / 1e6 for t, late in probe.stalls if t0_ns <= t < t1_ns]
         res.stall_spans_ns = [(t - late, t) for t, late in probe.stalls]
-        res.stalls_in_blocks = {
-            on: sum(
-                1
-                for t, late in probe.stalls
-                if late > 5_000_000
-                and any(b.on == on and b.start_ns <= t < b.end_ns for b in res.blocks)
-            )
-            for on in (True, False)
-        }
         if exit_code != 0:
             raise RuntimeError(f"the daemon exited with {exit_code} (see {workdir}/daemon.log)")
     finally:
@@ -1275,9 +1278,9 @@ def _interleaved_rows(results: dict[str, RunResult]) -> list[Row]:
         *_stall_rows(res, "@120 Hz, interleaved run"),
         row(
             "  machine stalls > 5 ms in recording-on blocks",
-            res.stalls_in_blocks.get(True, 0),
+            res.stalls_in_blocks(True),
             "",
-            goal=f"(in off blocks: {res.stalls_in_blocks.get(False, 0)})",
+            goal=f"(in off blocks: {res.stalls_in_blocks(False)})",
         ),
     ]
     if all(len(b.sent_ns) == len(b.latency_ms) for b in res.blocks):
