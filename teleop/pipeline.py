@@ -11,6 +11,7 @@ from teleop.frames import ARM_NAMES, ArmName, Pose
 from teleop.gestures import GestureClassifier, GestureParams
 from teleop.grip import GripDetector
 from teleop.mapping import ArmMapping, MappingParams, MotionLimits, Workspace
+from teleop.servo_limit import SetpointLimits
 from teleop.settings import Settings, WorkspaceSettings
 from teleop.tracking import HandAssigner
 from teleop.watchdog import Watchdog, WatchdogParams
@@ -110,6 +111,17 @@ class IKReachability:
         self._seed = q
         self._verified = pose
         return True
+
+
+def setpoint_limits(settings: Settings) -> SetpointLimits:
+    """The per-set-point motion limits of the arm writers (``dt`` is set per arm)."""
+    m = settings.mapping
+    return SetpointLimits(
+        max_linear_speed=m.max_linear_speed,
+        max_linear_accel=m.max_linear_accel,
+        max_angular_speed=m.max_angular_speed,
+        max_angular_accel=m.max_angular_accel,
+    )
 
 
 def build_engine(settings: Settings, calibrations: dict[ArmName, Similarity | None]) -> Engine:

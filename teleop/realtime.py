@@ -31,8 +31,13 @@ log = get_logger("teleop.realtime")
 _warned = threading.Event()
 
 
-def set_thread_priority(priority: int) -> str | None:
+def set_thread_priority(priority: int, *, reset_on_fork: bool = True) -> str | None:
     """Give the calling thread ``SCHED_FIFO`` at ``priority`` (1..99); 0 does nothing.
+
+    ``reset_on_fork`` (the default) adds ``SCHED_RESET_ON_FORK``, which Linux applies to every
+    new task, threads included: threads and processes the caller starts run at normal
+    priority. With False, threads started afterwards inherit the policy (a simulator process
+    that puts all of itself at real-time priority).
 
     Returns None on success (or for 0), else why it could not (logged once per process).
     """
@@ -45,7 +50,7 @@ def set_thread_priority(priority: int) -> str | None:
     if setter is None or fifo is None:
         reason = "real-time scheduling is not available on this platform"
     else:
-        policy = fifo | getattr(os, "SCHED_RESET_ON_FORK", 0)
+        policy = fifo | (getattr(os, "SCHED_RESET_ON_FORK", 0) if reset_on_fork else 0)
         try:
             setter(0, policy, os.sched_param(priority))  # 0: the calling thread (Linux)
             return None

@@ -49,7 +49,7 @@ from teleop.errors import CalibrationError, TeleopError
 from teleop.frames import ARM_NAMES, ArmName, Frame
 from teleop.logs import get_logger
 from teleop.mapping import MappedTarget
-from teleop.pipeline import build_engine
+from teleop.pipeline import build_engine, setpoint_limits
 from teleop.queues import LatestQueue
 from teleop.realtime import reset_thread_priority, set_thread_priority
 from teleop.recorder import Recorder
@@ -347,6 +347,7 @@ class Service:
                 reconnect_initial_s=arm_settings.reconnect_initial_s,
                 reconnect_max_s=arm_settings.reconnect_max_s,
                 realtime_priority=self._priority,
+                limits=setpoint_limits(self.settings),
             )
             writer.set_action(self.engine.action(arm))
             writer.start()

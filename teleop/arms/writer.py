@@ -4,15 +4,23 @@ The event loop never calls the driver. It sets the newest target and the safety 
 `ArmWriter.set_target` / `ArmWriter.set_action` (thread-safe, never block); the writer thread
 runs a fixed-rate loop at the controller's rate that
 
-- in ``stream`` and ``hold`` sends servoL from the newest target (``hold`` is FREEZE: the
-  service simply stops updating the target, so the held pose keeps being streamed and the
-  robot-side watchdog stays fed);
+- in ``stream`` and ``hold`` sends servoL toward the newest target through the arm's
+  `teleop.servo_limit.SetpointLimiter` (``hold`` is FREEZE: the service simply stops
+  updating the target, so the held pose keeps being streamed and the robot-side watchdog
+  stays fed);
 - in ``servo_stop`` calls servoStop once and then only feeds the watchdog;
 - in ``protective_stop`` calls triggerProtectiveStop once and then only feeds the watchdog.
 
-A new target is sent at once instead of waiting for the next tick, which takes up to one
-period (2 ms at 500 Hz) off the control-loop latency; the schedule then restarts from that send.
-Period jitter is measured as the lateness of scheduled sends against their deadline.
+Set-points go out on a grid of one per servo period, each one period of limited motion from
+the previous one: every set-point within ``v_max * dt`` of the last and every implied
+acceleration within ``a_max``, whatever the targets do (a target arrives every 8-17 ms and
+may jump; a late cycle never makes a longer step). The first set-point after a stop, a
+reconnect or a recovery starts at rest from the TCP pose the controller reports. A new target
+between two grid slots takes the next slot at once (and that slot's scheduled send is
+skipped), so the newest target does not wait for the grid, which takes up to one period off
+the control-loop latency while the controller still gets one set-point per cycle. A new stop
+action goes out at once. Period jitter is measured as the lateness of scheduled slots against
+their deadline.
 
 Results go back to the loop through an outbox (a deque, in order): the first send of every
 target (`SetpointSent`), telemetry at ``telemetry_hz``, and link changes. The loop is woken to
@@ -33,15 +41,18 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal, TypeAlias
 
 from teleop.arms.base import ArmDriver, SetpointSent, Target, Telemetry
 from teleop.errors import ArmCommandError, ArmConnectionError, ArmError, ProtectiveStopError
+from teleop.frames import Pose
 from teleop.logs import get_logger
 from teleop.realtime import set_thread_priority
+from teleop.servo_limit import SetpointLimiter, SetpointLimits
 
 ArmAction = Literal["stream", "hold", "servo_stop", "protective_stop"]
+_STOP_ACTIONS: frozenset[ArmAction] = frozenset({"servo_stop", "protective_stop"})
 # What the writer thread reports, in order: a set-point, a telemetry reading, a link change.
 Report: TypeAlias = SetpointSent | Telemetry | tuple[bool, str]
 
@@ -77,10 +88,13 @@ class ArmWriter:
         reconnect_initial_s: float = 0.2,
         reconnect_max_s: float = 2.0,
         realtime_priority: int = 0,
+        limits: SetpointLimits | None = None,
     ) -> None:
         self.name = name
         self.driver = driver
         self.period_s = 1.0 / rate_hz
+        base = limits if limits is not None else SetpointLimits()
+        self._limiter = SetpointLimiter(replace(base, dt=self.period_s))
         self.stats = WriterStats()
         self._loop = loop
         self._on_setpoint = on_setpoint
@@ -260,6 +274,7 @@ class ArmWriter:
             self._safety_stopped = False
             self._stop_sent = None
             self._servoing = False
+            self._limiter.unseed()
             with self._lock:
                 self._target = None  # nothing set during the stop may be acted on
             self._log.info("controller recovered")
@@ -268,10 +283,18 @@ class ArmWriter:
         period_ns = int(self.period_s * 1e9)
         sent_seq = -1
         cycle = 0
+        # The set-point grid: one set-point per slot, slot k due at ``deadline``. A new target
+        # (or action) between slots takes the next slot early, at once, and that slot's
+        # scheduled send is then skipped: the controller still gets one set-point per cycle,
+        # each one period of motion from the last, but the newest target does not wait.
         deadline = time.monotonic_ns()
+        slot_taken = False
+        handled_seq = -1
+        handled_action: ArmAction | None = None
         # What the controller was last told: a stop is sent once per entry into its action.
         self._stop_sent = None
         self._servoing = False
+        self._limiter.unseed()
         # Set when the controller refused a command because it is in a safety stop: nothing
         # is sent (not even watchdog kicks, the program is stopped) until a recovery.
         self._safety_stopped = False
@@ -280,6 +303,7 @@ class ArmWriter:
                 self._recover.clear()
                 self._run_recover()
                 deadline = time.monotonic_ns()
+                slot_taken = False
             with self._lock:
                 action = self._action
                 target = self._target
@@ -288,57 +312,81 @@ class ArmWriter:
             scheduled = now >= deadline
             if scheduled:
                 self.stats.lateness_ns.append(now - deadline)
-            if not self._safety_stopped:
-                try:
-                    sent = self._command(action, target)
-                except ProtectiveStopError as exc:
-                    self._safety_stopped = True
-                    self._servoing = False
-                    self.stats.servo_failures += 1
-                    self._log.warning(
-                        "controller in a safety stop: commands paused", error=str(exc)
-                    )
-                    with self._lock:
-                        self._target = None
-                    sent = False
-                if sent and target is not None and seq != sent_seq:
+                if now - deadline >= period_ns:  # fell a whole slot behind: do not burst
+                    deadline = now
+                deadline += period_ns
+                send = not slot_taken
+                slot_taken = False
+            else:
+                # Woken early: take the next slot now for a new target or a new action; a
+                # stop goes out at once even when the slot is already taken.
+                changed = seq != handled_seq or action != handled_action
+                stop_now = action != handled_action and action in _STOP_ACTIONS
+                send = (changed and not slot_taken) or stop_now
+                slot_taken = slot_taken or send
+            handled_seq, handled_action = seq, action
+            if send:
+                sent = self._send_slot(action, target)
+                if sent is not None and target is not None and seq != sent_seq:
                     sent_seq = seq
                     self.stats.setpoints += 1
                     self._report(
                         SetpointSent(
                             arm=self.name,
-                            pose=target.pose,
+                            pose=sent,
                             frame_id=target.frame_id,
                             frame_received_ns=target.frame_received_ns,
                             sent_ns=time.monotonic_ns(),
                         ),
                         urgent=False,
                     )
-            cycle += 1
-            self.stats.cycles = cycle
-            if cycle % self._telemetry_every == 0:
-                self._report_telemetry(self.driver.read_telemetry())
-            # Next tick one period after this send; a new target or action wakes us early.
-            deadline = (deadline if scheduled else now) + period_ns
-            if deadline < now:  # fell behind (overload): do not burst to catch up
-                deadline = now + period_ns
+                cycle += 1
+                self.stats.cycles = cycle
+                if cycle % self._telemetry_every == 0:
+                    self._report_telemetry(self.driver.read_telemetry())
             self._wake.clear()
             with self._lock:
                 pending = self._target_seq != seq or self._action != action
-            if not pending:
+            if not pending or slot_taken:
                 self._wake.wait(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
 
-    def _command(self, action: ArmAction, target: Target | None) -> bool:
-        """This cycle's call to the driver; True when a servo set-point went out."""
+    def _send_slot(self, action: ArmAction, target: Target | None) -> Pose | None:
+        """One slot's command; the servo set-point sent, or None when none went out."""
+        if self._safety_stopped:
+            return None
+        try:
+            return self._command(action, target)
+        except ProtectiveStopError as exc:
+            self._safety_stopped = True
+            self._servoing = False
+            self._limiter.unseed()
+            self.stats.servo_failures += 1
+            self._log.warning("controller in a safety stop: commands paused", error=str(exc))
+            with self._lock:
+                self._target = None
+            return None
+
+    def _command(self, action: ArmAction, target: Target | None) -> Pose | None:
+        """This slot's call to the driver; the servo set-point when one went out.
+
+        Streaming goes through the limiter: the set-point is one period of limited motion
+        toward the newest target, from the previous set-point; the first one after a stop, a
+        reconnect or a recovery starts at rest from the TCP pose the controller reports now.
+        """
         if action in ("stream", "hold"):
             self._stop_sent = None
             if target is None:
                 self.driver.kick_watchdog()
-                return False
-            self.driver.servo(target.pose, self.period_s)
+                return None
+            limiter = self._limiter
+            if not limiter.seeded:
+                limiter.seed(self.driver.read_telemetry().tcp_pose)
+            pose = limiter.step(target.pose)
+            self.driver.servo(pose, self.period_s)
             self._servoing = True
             self.stats.servo_calls += 1
-            return True
+            return pose
+        self._limiter.unseed()
         if self._stop_sent != action:
             self._stop_sent = action
             if action == "servo_stop":
@@ -348,6 +396,6 @@ class ArmWriter:
                 self.driver.trigger_protective_stop()
                 self._safety_stopped = True  # the controller stops its program
             self._servoing = False
-            return False
+            return None
         self.driver.kick_watchdog()
-        return False
+        return None

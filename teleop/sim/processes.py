@@ -18,9 +18,20 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+# The UR controller simulators stand in for controllers on their own machines: they run at a
+# real-time priority above the daemon's default (20), so that on a busy host the daemon is
+# starved before a "controller" is, as it would be in a real cell (where the controller's
+# timing never depends on the control PC's load).
+CONTROLLER_REALTIME_PRIORITY = 30
+
 
 class SimProcess:
-    """A simulator child process; use as a context manager."""
+    """A simulator child process; use as a context manager.
+
+    ``args`` are ``teleop sim``'s arguments (``["ur", "--host", ...]``). A UR controller
+    simulator gets ``--realtime-priority`` ``controller_priority`` (default
+    `CONTROLLER_REALTIME_PRIORITY`; 0 = normal scheduling) unless ``args`` already say.
+    """
 
     def __init__(
         self,
@@ -29,7 +40,10 @@ class SimProcess:
         ready_timeout_s: float = 15.0,
         stderr_path: Path | None = None,
         name: str = "sim",
+        controller_priority: int = CONTROLLER_REALTIME_PRIORITY,
     ) -> None:
+        if args[:1] == ["ur"] and controller_priority and "--realtime-priority" not in args:
+            args = [*args, "--realtime-priority", str(controller_priority)]
         self.args = args
         self.name = name
         self.ready_timeout_s = ready_timeout_s

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 from e2e_helpers import (
+    F64,
     START_TIMEOUT_S,
     StateLog,
     TrackingFit,
@@ -50,9 +51,14 @@ STALL_WINDOW_S = 0.15  # what a stall disturbs afterwards: the lag plus a few se
 
 
 def _follow_figures(
-    session: Session, arm: ArmName, controller_ns: NDArray[np.int64] | None
+    session: Session, arm: ArmName, controller: tuple[NDArray[np.int64], F64] | None
 ) -> tuple[TrackingFit, dict[str, float]]:
     """The tracking fit of one arm after settling, and the mapping's sweep figures.
+
+    The commanded path is what the controller received (``controller``: servoL arrival
+    times and poses) when there is a controller simulator, else the mapped targets (the
+    in-process arm): the session records only the first set-point sent for each target, and
+    the limited stream moves on between targets.
 
     Telemetry samples during or shortly after a stall (a gap > 25 ms in the arm's set-points,
     in its telemetry, or in the servoL arrivals at its controller simulator) are left out and
@@ -66,14 +72,15 @@ def _follow_figures(
     window = (tel.read_ns > start) & (tel.read_ns < end)
     stalled = after_gaps(tel.read_ns, sp.sent_ns, STALL_GAP_S, STALL_WINDOW_S)
     stalled |= after_gaps(tel.read_ns, tel.read_ns, STALL_GAP_S, STALL_WINDOW_S)
-    if controller_ns is not None:
-        stalled |= after_gaps(tel.read_ns, controller_ns, STALL_GAP_S, STALL_WINDOW_S)
+    if controller is not None:
+        stalled |= after_gaps(tel.read_ns, controller[0], STALL_GAP_S, STALL_WINDOW_S)
     keep = window & ~stalled
     assert keep.sum() >= 0.25 * window.sum() > 100, (
         f"{arm}: {int(keep.sum())} of {int(window.sum())} telemetry samples left after "
         "leaving out stalls: the daemon or its controller stalls most of the time"
     )
-    fit = tracking_fit(sp.sent_ns, sp.pose, tel.read_ns[keep], tel.tcp_pose[keep])
+    commanded_ns, commanded = controller if controller is not None else (tgt.mapped_ns, tgt.pose)
+    fit = tracking_fit(commanded_ns, commanded, tel.read_ns[keep], tel.tcp_pose[keep])
     hand = session.hands[arm]
     in_run = hand.received_ns >= int(tgt.frame_received_ns[0])
     palm_x = hand.position[in_run, 0]
@@ -133,7 +140,7 @@ async def _run_sweep(
 def _check_follow(
     session: Session,
     report: dict[str, Any],
-    controllers: dict[ArmName, NDArray[np.int64]] | None = None,
+    controllers: dict[ArmName, tuple[NDArray[np.int64], F64]] | None = None,
 ) -> None:
     for arm in ARM_NAMES:
         fit, fig = _follow_figures(session, arm, controllers[arm] if controllers else None)
@@ -165,7 +172,10 @@ def test_both_arms_follow_the_sweep_through_ur_rtde(tmp_path: Path) -> None:
     session = session_of(tmp_path)
     report: dict[str, Any] = {}
     arrivals = {
-        arm: np.asarray([int(c["t_ns"]) for c in sims[arm].commands("servoL")], dtype=np.int64)
+        arm: (
+            np.asarray([int(c["t_ns"]) for c in sims[arm].commands("servoL")], dtype=np.int64),
+            np.asarray([c["pose"] for c in sims[arm].commands("servoL")], dtype=np.float64),
+        )
         for arm in ARM_NAMES
     }
     _check_follow(session, report, arrivals)

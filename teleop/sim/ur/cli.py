@@ -18,6 +18,7 @@ import sys
 import threading
 from types import FrameType
 
+from teleop.realtime import set_thread_priority
 from teleop.sim.ur.server import ControllerSimulator
 
 log = logging.getLogger("teleop.sim.ur")
@@ -54,6 +55,16 @@ def _latency(text: str) -> float:
     return value
 
 
+def _priority(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer 0..99, got {text!r}") from None
+    if not 0 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"expected a priority in 0..99, got {text!r}")
+    return value
+
+
 def _host(text: str) -> str:
     try:
         address = ipaddress.ip_address(text)
@@ -87,6 +98,16 @@ def build_parser(prog: str = "teleop sim ur") -> argparse.ArgumentParser:
         help="answer 'false' to the dashboard's 'is in remote control'",
     )
     parser.add_argument("--rate", type=_positive, default=500.0, help="control rate in Hz")
+    parser.add_argument(
+        "--realtime-priority",
+        type=_priority,
+        default=0,
+        metavar="N",
+        help="run every thread at SCHED_FIFO priority N (1..99; 0 = normal scheduling), as a "
+        "real controller runs on its own machine: above the daemon's, a busy host then starves "
+        "the daemon before the 'controller' (default 0; teleop demo, the tests and the bench "
+        "pass 30)",
+    )
     parser.add_argument("--log-level", default="INFO", help="stderr log level (default INFO)")
     return parser
 
@@ -102,6 +123,11 @@ def main(argv: list[str] | None = None) -> int:
         level=getattr(logging, str(args.log_level).upper(), logging.INFO),
         format="%(asctime)s %(levelname)s %(name)s[" + args.host + "]: %(message)s",
     )
+    if args.realtime_priority:
+        # Before any thread starts: the simulator's threads inherit the calling thread's policy.
+        why_not = set_thread_priority(args.realtime_priority, reset_on_fork=False)
+        if why_not is not None:
+            log.warning("real-time priority %d not set: %s", args.realtime_priority, why_not)
     sim = ControllerSimulator(
         args.host,
         rate_hz=args.rate,
