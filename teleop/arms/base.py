@@ -84,10 +84,12 @@ class ArmDriver(Protocol):
 
     name: str
 
-    def connect(self) -> None:
+    def connect(self, *, control: bool = True) -> None:
         """Open the links and start whatever the controller runs for servoing.
 
-        Raises ArmConnectionError, RemoteControlError or RegistersInUseError.
+        ``control=False`` opens only what telemetry needs and starts nothing on the
+        controller (while a protective stop is latched); a later call with ``control=True``
+        adds the rest. Raises ArmConnectionError, RemoteControlError or RegistersInUseError.
         """
 
     def servo(self, pose: Pose, dt: float) -> None:
@@ -102,6 +104,12 @@ class ArmDriver(Protocol):
 
     def trigger_protective_stop(self) -> None:
         """Ask the controller for a protective stop (ur_rtde ``triggerProtectiveStop``)."""
+
+    def fallback_protective_stop(self) -> str:
+        """Stop the arm on a path independent of the servo link, from any thread: the writer
+        calls it when a protective stop was not confirmed in time (its own thread may be
+        stuck in a blocked call). Returns how it was delivered; raises ArmError when no path
+        worked."""
 
     def kick_watchdog(self) -> None:
         """Feed the robot-side watchdog (called every cycle, also while halted)."""

@@ -66,9 +66,10 @@ class SimulatedArm:
             self._pose[i] += move[i]
         self._pose[3:] = target[3:]
 
-    def connect(self) -> None:
+    def connect(self, *, control: bool = True) -> None:
         with self._lock:
-            self._runtime_state = RUNTIME_STATE_PLAYING
+            if control and self._safety_mode == SAFETY_MODE_NORMAL:
+                self._runtime_state = RUNTIME_STATE_PLAYING
             self._last_ns = time.monotonic_ns()
 
     def servo(self, pose: Pose, dt: float) -> None:
@@ -89,6 +90,10 @@ class SimulatedArm:
             self._target = None
             self._safety_mode = SAFETY_MODE_PROTECTIVE_STOP
             self._runtime_state = RUNTIME_STATE_STOPPED
+
+    def fallback_protective_stop(self) -> str:
+        self.trigger_protective_stop()
+        return "in-process protective stop"
 
     def kick_watchdog(self) -> None:
         with self._lock:

@@ -46,6 +46,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -82,6 +83,10 @@ TELEMETRY_VARIABLES = [
     "safety_status_bits",
     "robot_status_bits",
 ]
+SCRIPT_PORT = 30003  # the controller's real-time interface: accepts URScript programs
+DASHBOARD_PORT = 29999
+# The fallback stop: replaces the running program and latches a protective stop.
+PROTECTIVE_STOP_PROGRAM = "def teleop_protective_stop():\n  protective_stop()\nend\n"
 SERVO_STOP_DECEL = 10.0  # m/s^2, ur_rtde's default for servoStop
 # The receive interface's output rate. The writer reads telemetry at 125 Hz, so streaming it at
 # the 500 Hz control rate only burns CPU: ur_rtde's receive thread costs about 17 % of a core
@@ -207,7 +212,8 @@ class URDriver:
         self._next_period: float | None = None
         self._control: Any = None
         self._receive: Any = None
-        self._connected = False
+        self._connected = False  # the receive link is up (telemetry)
+        self._control_linked = False  # the control link is up too (commands)
         self._servo_since_kick = False
         self._watchdog_armed = False
         # True after a command ur_rtde waits on: the next command may wait for it to finish.
@@ -217,16 +223,20 @@ class URDriver:
 
     # ------------------------------------------------------------------ link
     @_waits_for_reply
-    def connect(self) -> None:
-        """Open the control and receive links and upload the script (the first servo arms
-        the watchdog).
+    def connect(self, *, control: bool = True) -> None:
+        """Open the receive link and, with ``control`` (the default), the control link, which
+        uploads and starts ur_rtde's control script (the first servo arms the watchdog).
+
+        ``control=False`` only watches: while a protective stop is latched the daemon must
+        not restart a program on the controller until an operator reset (:meth:`recover`).
+        A later ``connect()`` adds the control link.
 
         The first call creates the ur_rtde objects; later calls (after :meth:`disconnect`)
         reuse them through ``reconnect()``. (Destroying a ur_rtde interface holds the GIL for
         ~0.5 s each, stalling the event loop, so the objects live as long as the driver:
         keep one URDriver per arm for the life of the process.)
         """
-        if self._connected:
+        if self._connected and (self._control_linked or not control):
             return
         import rtde_control
         import rtde_receive
@@ -234,43 +244,52 @@ class URDriver:
         # ur_rtde's receive threads (started here, or anew by reconnect) get rt_priority:
         # see teleop.realtime.adopt_new_native_threads.
         with adopt_new_native_threads(self.rt_priority):
-            if self._control is None:
-                try:
-                    self._control = rtde_control.RTDEControlInterface(
-                        self.host,
-                        self.frequency,
-                        rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT,
-                        50002,
-                        self.rt_priority,
-                    )
-                except RuntimeError as exc:
-                    raise classify_runtime_error(self.name, self.host, exc) from exc
-            elif not self._control.isConnected():
-                self._reconnect(self._control, "control")
-            if self._receive is None:
-                try:
-                    self._receive = rtde_receive.RTDEReceiveInterface(
-                        self.host,
-                        self.receive_frequency,
-                        TELEMETRY_VARIABLES,
-                        False,
-                        False,
-                        self.rt_priority,
-                    )
-                except RuntimeError as exc:
-                    _quietly(self._control.disconnect)
-                    raise classify_runtime_error(self.name, self.host, exc) from exc
-            elif not self._receive.isConnected():
-                try:
-                    self._reconnect(self._receive, "receive")
-                except ArmError:
-                    _quietly(self._control.disconnect)
-                    raise
-        self._connected = True
+            if not self._connected:
+                self._connect_receive(rtde_receive)
+                self._connected = True
+                self._reset_staleness()
+            if control:
+                self._connect_control(rtde_control)
         self._servo_since_kick = False
         self._watchdog_armed = False
-        self._reset_staleness()
-        log.info("arm %s connected to %s", self.name, self.host)
+        log.info(
+            "arm %s connected to %s (%s)",
+            self.name,
+            self.host,
+            "control and receive" if self._control_linked else "receive only",
+        )
+
+    def _connect_receive(self, rtde_receive: Any) -> None:
+        if self._receive is None:
+            try:
+                self._receive = rtde_receive.RTDEReceiveInterface(
+                    self.host,
+                    self.receive_frequency,
+                    TELEMETRY_VARIABLES,
+                    False,
+                    False,
+                    self.rt_priority,
+                )
+            except RuntimeError as exc:
+                raise classify_runtime_error(self.name, self.host, exc) from exc
+        elif not self._receive.isConnected():
+            self._reconnect(self._receive, "receive")
+
+    def _connect_control(self, rtde_control: Any) -> None:
+        if self._control is None:
+            try:
+                self._control = rtde_control.RTDEControlInterface(
+                    self.host,
+                    self.frequency,
+                    rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT,
+                    50002,
+                    self.rt_priority,
+                )
+            except RuntimeError as exc:
+                raise classify_runtime_error(self.name, self.host, exc) from exc
+        elif not self._control.isConnected():
+            self._reconnect(self._control, "control")
+        self._control_linked = True
 
     def _reconnect(self, interface: Any, what: str) -> None:
         try:
@@ -300,7 +319,8 @@ class URDriver:
         if not self._connected:
             return
         self._connected = False
-        control, receive = self._control, self._receive
+        linked, self._control_linked = self._control_linked, False
+        control, receive = (self._control if linked else None), self._receive
         if control is not None and receive is not None and self._link_is_live(control, receive):
             _quietly(control.stopScript)
         # Each ur_rtde disconnect sleeps about 0.5 s with the GIL released: close both
@@ -340,9 +360,20 @@ class URDriver:
         control, receive = self._control, self._receive
         if not self._connected or control is None or receive is None:
             raise ArmConnectionError(self.name, f"not connected to {self.host}")
+        if not self._control_linked:
+            raise ArmConnectionError(
+                self.name, f"only watching {self.host} (no control link while stopped)"
+            )
         if not control.isConnected():
             raise ArmConnectionError(self.name, f"RTDE control link to {self.host} lost")
         return control, receive
+
+    def _require_receive(self) -> Any:
+        """The receive interface; ArmConnectionError when it is not connected."""
+        receive = self._receive
+        if not self._connected or receive is None:
+            raise ArmConnectionError(self.name, f"not connected to {self.host}")
+        return receive
 
     def _send(self, what: str, method: Any, *args: Any) -> bool:
         """A command ur_rtde sends at once (servoL, kickWatchdog), unless a waiting command
@@ -452,6 +483,43 @@ class URDriver:
             time.sleep(0.002)
         raise ArmCommandError(self.name, "triggerProtectiveStop: no safety stop reported in 0.5 s")
 
+    def fallback_protective_stop(self, timeout_s: float = 0.25) -> str:
+        """Stop the arm without ur_rtde (callable from any thread; see ArmDriver).
+
+        Sends a one-line URScript program calling ``protective_stop()`` to the script port
+        (30003): the controller replaces whatever program runs with it, and it latches a
+        protective stop as ``triggerProtectiveStop`` does. Only when that port cannot be
+        reached, the dashboard's ``stop`` (29999) stops the running program instead. Then the
+        dashboard's ``safetystatus`` is asked until it confirms (within ``timeout_s``). Fresh
+        sockets with timeouts: nothing here waits on ur_rtde's state or locks.
+        """
+        failures: list[str] = []
+        how = ""
+        try:
+            with socket.create_connection((self.host, SCRIPT_PORT), timeout=timeout_s) as sock:
+                sock.sendall(PROTECTIVE_STOP_PROGRAM.encode("ascii"))
+            how = f"protective_stop() on {self.host}:{SCRIPT_PORT}"
+        except OSError as exc:
+            failures.append(f"script port {SCRIPT_PORT}: {exc}")
+        try:
+            with _Dashboard(self.host, timeout_s) as dashboard:
+                if not how:
+                    reply = dashboard.ask("stop")
+                    how = f"dashboard stop on {self.host} ({reply!r})"
+                deadline = time.monotonic() + timeout_s
+                status = dashboard.ask("safetystatus")
+                while "PROTECTIVE_STOP" not in status and time.monotonic() < deadline:
+                    time.sleep(0.005)
+                    status = dashboard.ask("safetystatus")
+                return f"{how}; dashboard: {status}"
+        except OSError as exc:
+            failures.append(f"dashboard: {exc}")
+        if how:
+            return f"{how}; not confirmed ({'; '.join(failures)})"
+        raise ArmConnectionError(
+            self.name, f"fallback protective stop failed: {'; '.join(failures)}"
+        )
+
     def kick_watchdog(self) -> None:
         """Feed the controller's RTDE watchdog (skipped when a servoL already fed it)."""
         control, _ = self._require()
@@ -463,17 +531,19 @@ class URDriver:
 
     @_waits_for_reply
     def recover(self) -> None:
-        """Unlock a protective stop (dashboard), re-upload the script; the next servo re-arms
-        the watchdog."""
+        """After an operator reset: unlock a protective stop (dashboard), then (re)start the
+        control script; the next servo re-arms the watchdog.
+
+        The control link is opened only once the stop has released, so no program is started
+        on a controller that is still stopped (while latched the writer only watched).
+        """
         import dashboard_client
 
-        control, receive = self._control, self._receive
-        if not self._connected or control is None or receive is None:
-            self.connect()
-        elif not control.isConnected() or not receive.isConnected():
+        receive = self._receive
+        if not self._connected or receive is None or not receive.isConnected():
             self.disconnect()
-            self.connect()
-        control, receive = self._require()
+            self.connect(control=False)
+        receive = self._require_receive()
         dashboard = dashboard_client.DashboardClient(self.host)
         try:
             dashboard.connect()
@@ -490,6 +560,14 @@ class URDriver:
             if time.monotonic() > deadline:
                 raise ProtectiveStopError(self.name, "the protective stop did not release in 1 s")
             time.sleep(0.005)
+        control = self._control
+        if not self._control_linked or control is None or not control.isConnected():
+            self._control_linked = False
+            self.connect()  # uploads and starts the script on the stopped controller
+        control, receive = self._require()
+        if self._call("isProgramRunning", control.isProgramRunning):
+            self._recovered(receive)
+            return
         # The last servoL may still sit in the command register and would run again when the
         # script restarts: overwrite it with the no-op (kick, command 0) first.
         _quietly(control.kickWatchdog)
@@ -502,11 +580,15 @@ class URDriver:
             if time.monotonic() > deadline:
                 self._raise_refused("reuploadScript (program did not start within 2 s)")
             time.sleep(0.002)
+        self._recovered(receive)
+
+    def _recovered(self, receive: Any) -> None:
         # The receive interface (125 Hz) reports the restart a few ms later; wait for it, so
         # the telemetry the watchdog sees next already says "playing".
+        deadline = time.monotonic() + 2.0
         while int(receive.getRuntimeState()) != RUNTIME_STATE_PLAYING:
             if time.monotonic() > deadline:
-                self._raise_refused("reuploadScript (telemetry did not report it running)")
+                self._raise_refused("restart (telemetry did not report the program running)")
             time.sleep(0.002)
         self._reset_staleness()
         self._watchdog_armed = False  # armed again by the first servo after the recovery
@@ -519,7 +601,7 @@ class URDriver:
 
     def read_telemetry(self) -> Telemetry:
         """Read the newest state. Raises ArmConnectionError when the link is down or stale."""
-        _, receive = self._require()
+        receive = self._require_receive()
         try:
             if not receive.isConnected():
                 raise ArmConnectionError(self.name, f"RTDE receive link to {self.host} lost")
@@ -591,6 +673,29 @@ class URDriver:
         delay = deadline - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
+
+
+class _Dashboard:
+    """A bare dashboard-server connection (29999): one reply line per command."""
+
+    def __init__(self, host: str, timeout_s: float) -> None:
+        self._sock = socket.create_connection((host, DASHBOARD_PORT), timeout=timeout_s)
+        self._file = self._sock.makefile("rb")
+        self._file.readline()  # the banner
+
+    def ask(self, command: str) -> str:
+        self._sock.sendall(command.encode("ascii") + b"\n")
+        line = self._file.readline()
+        if not line:
+            raise ConnectionError("the dashboard server closed the connection")
+        return line.decode("utf-8", "replace").strip()
+
+    def __enter__(self) -> _Dashboard:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self._file.close()
+        self._sock.close()
 
 
 def _quietly(method: Any) -> None:

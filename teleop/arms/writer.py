@@ -44,7 +44,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Literal, TypeAlias
 
-from teleop.arms.base import ArmDriver, SetpointSent, Target, Telemetry
+from teleop.arms.base import (
+    STOPPING_SAFETY_MODES,
+    ArmDriver,
+    SetpointSent,
+    Target,
+    Telemetry,
+)
 from teleop.errors import ArmCommandError, ArmConnectionError, ArmError, ProtectiveStopError
 from teleop.frames import Pose
 from teleop.logs import get_logger
@@ -67,6 +73,7 @@ class WriterStats:
     setpoints: int = 0
     connects: int = 0
     link_losses: int = 0
+    fallback_stops: int = 0
     lateness_ns: deque[int] = field(default_factory=lambda: deque(maxlen=20000))
 
 
@@ -89,6 +96,7 @@ class ArmWriter:
         reconnect_max_s: float = 2.0,
         realtime_priority: int = 0,
         limits: SetpointLimits | None = None,
+        stop_confirm_s: float = 0.05,
     ) -> None:
         self.name = name
         self.driver = driver
@@ -124,6 +132,8 @@ class ArmWriter:
         self._stop_sent: ArmAction | None = None
         self._servoing = False
         self._safety_stopped = False
+        self._stop_confirm_s = stop_confirm_s
+        self._stop_confirmed = False
 
     # -- called from the event loop ------------------------------------------------------
 
@@ -145,6 +155,43 @@ class ArmWriter:
                 self._target = None
         if changed:
             self._wake.set()
+            if action == "protective_stop":
+                self._guard_protective_stop()
+
+    def _guard_protective_stop(self) -> None:
+        """Check, ``stop_confirm_s`` after asking, that the controller reports the stop; if
+        not, deliver it on a path independent of the writer thread (which may be stuck in a
+        blocked ur_rtde call): the driver's ``fallback_protective_stop`` in a thread of its
+        own."""
+        self._stop_confirmed = False
+        asked_ns = time.monotonic_ns()
+
+        def check() -> None:
+            if self._action != "protective_stop" or self._stop_confirmed:
+                return
+            self._log.warning(
+                "protective stop not confirmed by the controller in time: sending the fallback",
+                after_ms=round((time.monotonic_ns() - asked_ns) / 1e6, 1),
+            )
+            threading.Thread(
+                target=self._fallback_stop, name=f"pstop-{self.name}", daemon=True
+            ).start()
+
+        self._loop.call_later(self._stop_confirm_s, check)
+
+    def _fallback_stop(self) -> None:
+        """The driver's independent stop path; logs what it achieved (any thread)."""
+        fallback = getattr(self.driver, "fallback_protective_stop", None)
+        if fallback is None:
+            self._log.error("no fallback stop path for this arm backend")
+            return
+        try:
+            how = fallback()
+        except ArmError as exc:
+            self._log.error("fallback protective stop failed", error=str(exc))
+            return
+        self.stats.fallback_stops += 1
+        self._log.warning("fallback protective stop delivered", path=how)
 
     def request_recover(self) -> None:
         """After an operator reset: have the writer thread unlock and restart the controller."""
@@ -210,6 +257,8 @@ class ArmWriter:
         self._report((up, reason), urgent=True)
 
     def _report_telemetry(self, telemetry: Telemetry) -> None:
+        if telemetry.safety_mode in STOPPING_SAFETY_MODES:
+            self._stop_confirmed = True
         modes = (telemetry.robot_mode, telemetry.safety_mode, telemetry.runtime_state)
         urgent = modes != self._reported_modes
         self._reported_modes = modes
@@ -221,8 +270,11 @@ class ArmWriter:
         down_reported = False  # report a failing link once per outage, not once per retry
         try:
             while not self._stopping.is_set():
+                # While a protective stop is latched, only watch: no program is (re)started on
+                # the controller before an operator reset asks for a recovery.
+                watch_only = self._action == "protective_stop" and not self._recover.is_set()
                 try:
-                    self.driver.connect()
+                    self.driver.connect(control=not watch_only)
                 except ArmError as exc:
                     if not down_reported:
                         down_reported = True
@@ -236,8 +288,13 @@ class ArmWriter:
                 self.stats.connects += 1
                 with self._lock:
                     self._target = None  # never resume toward a pre-disconnect target
-                self._report_link(True, "connected")
+                self._report_link(
+                    True, "connected (watching only: protective stop latched)" if watch_only
+                    else "connected",
+                )
                 try:
+                    if watch_only:
+                        self._watch_loop()
                     self._servo_loop()
                 except (ArmConnectionError, ArmCommandError) as exc:
                     # A refused command means the control script is no longer ours (stopped by
@@ -263,13 +320,40 @@ class ArmWriter:
         except ArmError as exc:
             self._log.warning("stop on shutdown failed", error=str(exc))
 
-    def _run_recover(self) -> None:
+    def _watch_loop(self) -> None:
+        """Connected without a control link while a protective stop is latched: report
+        telemetry; make sure the controller really is stopped (the fallback stop, once per
+        connection, if it is not); return once an operator reset's recovery succeeded."""
+        period_s = self.period_s * self._telemetry_every
+        fallback_sent = False
+        while not self._stopping.is_set():
+            if self._recover.is_set():
+                self._recover.clear()
+                if self._run_recover():
+                    return
+            telemetry = self.driver.read_telemetry()
+            self._report_telemetry(telemetry)
+            if telemetry.safety_mode in STOPPING_SAFETY_MODES:
+                self._stop_confirmed = True
+            elif not fallback_sent:
+                fallback_sent = True
+                self._log.warning(
+                    "protective stop latched but the controller reports safety mode "
+                    f"{telemetry.safety_mode}: sending the fallback stop"
+                )
+                self._fallback_stop()
+            self._wake.wait(period_s)
+            self._wake.clear()
+
+    def _run_recover(self) -> bool:
+        """The controller's recovery after an operator reset; True when it succeeded."""
         try:
             self.driver.recover()
         except ArmConnectionError:
             raise
         except ArmError as exc:
             self._log.error("recovery failed", error=str(exc))
+            return False
         else:
             self._safety_stopped = False
             self._stop_sent = None
@@ -278,6 +362,7 @@ class ArmWriter:
             with self._lock:
                 self._target = None  # nothing set during the stop may be acted on
             self._log.info("controller recovered")
+            return True
 
     def _servo_loop(self) -> None:
         period_ns = int(self.period_s * 1e9)
@@ -393,7 +478,8 @@ class ArmWriter:
                 if self._servoing:
                     self.driver.servo_stop()
             else:
-                self.driver.trigger_protective_stop()
+                self.driver.trigger_protective_stop()  # returns once the controller reports it
+                self._stop_confirmed = True
                 self._safety_stopped = True  # the controller stops its program
             self._servoing = False
             return None

@@ -97,9 +97,9 @@ def test_the_arm_writer_thread_runs_at_the_requested_priority() -> None:
     seen: list[tuple[str, int]] = []
 
     class ProbeArm(SimulatedArm):
-        def connect(self) -> None:
+        def connect(self, *, control: bool = True) -> None:
             seen.append(thread_priority())
-            super().connect()
+            super().connect(control=control)
 
     import asyncio
 

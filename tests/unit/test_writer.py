@@ -23,10 +23,10 @@ class RecordingArm(SimulatedArm):
         self.fail_next_telemetry = False
         self.connects = 0
 
-    def connect(self) -> None:
+    def connect(self, *, control: bool = True) -> None:
         self.connects += 1
         self.calls.append("connect")
-        super().connect()
+        super().connect(control=control)
 
     def servo(self, pose: Pose, dt: float) -> None:
         self.calls.append("servo")

@@ -8,12 +8,15 @@ Exact strings matter where ur_rtde checks them (``Stopped``, ``Protective stop r
 * ``sim gripper object <pos>|none``  -> ``Gripper object at <pos>`` / ``Gripper object removed``
 * ``sim remote control on|off``      -> ``Remote control on`` / ``Remote control off``
 * ``sim state``                      -> one JSON object with the controller state
+* ``sim drop command <id>|none``     -> ``Dropping command <id>`` / ``Dropping no commands``:
+  RTDE input packages carrying command ``<id>`` (e.g. 31, triggerProtectiveStop) are dropped
+  on arrival, so the ur_rtde call that sent it blocks until its own timeout
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from teleop.sim.ur.controller import (
     RUNTIME_PAUSED,
@@ -49,6 +52,7 @@ class DashboardContext:
     remote_control: bool = True
     loaded_program: str = ""
     powered: bool = True
+    dropped_commands: set[int] = field(default_factory=set)
 
 
 def reply(command: str, ctx: DashboardContext) -> tuple[str, bool]:
@@ -151,6 +155,15 @@ def _sim_command(text: str, low: str, ctx: DashboardContext) -> str:
     if words[:3] == ["sim", "remote", "control"] and len(words) == 4 and words[3] in ("on", "off"):
         ctx.remote_control = words[3] == "on"
         return f"Remote control {words[3]}"
+    if words[:3] == ["sim", "drop", "command"] and len(words) == 4:
+        if words[3] == "none":
+            ctx.dropped_commands.clear()
+            return "Dropping no commands"
+        try:
+            ctx.dropped_commands.add(int(words[3]))
+        except ValueError:
+            return f"could not understand: '{text}'"
+        return f"Dropping command {int(words[3])}"
     if low == "sim state":
         state = {
             "q": [round(float(v), 6) for v in st.q],

@@ -2,7 +2,10 @@
 
 The simulator has no URScript interpreter. It recognises the ur_rtde control script
 (``def rtde_control():`` ... ``end``) and emulates its register protocol; any other program is
-logged and ignored. The register offsets (0, or 24 with FLAG_UPPER_RANGE_REGISTERS) are read
+logged and ignored, except a program whose statements are all ``protective_stop()`` (what a
+client sends when it must stop the arm without its RTDE link, see
+`teleop.arms.ur.URDriver.fallback_protective_stop`), which raises a protective stop as the
+URScript function does. The register offsets (0, or 24 with FLAG_UPPER_RANGE_REGISTERS) are read
 from the lines ``global reg_offset_int = ...`` / ``global reg_offset_float = ...``.
 """
 
@@ -29,6 +32,15 @@ class Program:
     def is_rtde_control(self) -> bool:
         """True for ur_rtde's control script, whose register protocol the simulator runs."""
         return self.name == "rtde_control"
+
+    @property
+    def is_protective_stop(self) -> bool:
+        """True for a program that only calls ``protective_stop()`` (comments aside)."""
+        body = [
+            line.split("#", 1)[0].strip() for line in self.text.splitlines()[1:-1]
+        ]
+        statements = [line for line in body if line]
+        return bool(statements) and all(line == "protective_stop()" for line in statements)
 
 
 def _offsets(lines: list[str]) -> tuple[int, int]:

@@ -482,6 +482,14 @@ class ControllerSimulator:
         except struct.error:
             log.warning("RTDE client %s sent a malformed data package", conn.peer)
             return
+        dropped = self.dashboard.dropped_commands
+        if dropped:
+            cmd = values.get(f"input_int_register_{self.controller.state.reg_offset_int}")
+            if cmd in dropped:
+                # Fault injection (dashboard ``sim drop command``): the package never arrived,
+                # so the client's call waits for an answer that does not come.
+                self._event("command_dropped", {"cmd": COMMAND_NAMES.get(int(cmd), str(cmd))})
+                return
         effective_ns = received_ns + self.latency_ns
         self._inputs.append((effective_ns, received_ns, values))
         if self.recorder is not None:
@@ -562,6 +570,10 @@ class ControllerSimulator:
                 self._event(
                     "script_received", {"program": program.name, "bytes": len(program.text)}
                 )
+                if program.is_protective_stop:
+                    with self.lock:
+                        self.controller.protective_stop(f"script {program.name}: protective_stop()")
+                    continue
                 if not program.is_rtde_control:
                     log.warning("script port %s: program %s is not simulated", peer, program.name)
                     continue
