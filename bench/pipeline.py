@@ -164,6 +164,9 @@ class Scenario:
     analyze: bool = False
     recording: bool = True
     interleave_s: float = 0.0  # > 0: recording toggled on/off in blocks of this length
+    # The writers send each target as it is, at once (the pre-limiter staircase: what the arms
+    # got before the per-set-point limits), for the before/after rows only.
+    staircase: bool = False
 
 
 def scenarios(quick: bool) -> list[Scenario]:
@@ -179,6 +182,7 @@ def scenarios(quick: bool) -> list[Scenario]:
             Scenario("paper", 60.0, "jabs", 0.5, 10.4, paper=True, analyze=True),
             Scenario("ours-sweep", 60.0, "sweep", 0.5, 6.0, analyze=True),
             Scenario("paper-sweep", 60.0, "sweep", 0.5, 6.0, paper=True, analyze=True),
+            *_limiter_pairs(jabs_s=10.4, sweep_s=6.0),
         ]
     return [
         Scenario("60", 60.0, "sinusoid", 2.0, 20.0),
@@ -191,6 +195,18 @@ def scenarios(quick: bool) -> list[Scenario]:
         Scenario("paper", 60.0, "jabs", 0.5, 26.0, paper=True, analyze=True),
         Scenario("ours-sweep", 60.0, "sweep", 0.5, 16.0, analyze=True),
         Scenario("paper-sweep", 60.0, "sweep", 0.5, 16.0, paper=True, analyze=True),
+        *_limiter_pairs(jabs_s=26.0, sweep_s=16.0),
+    ]
+
+
+def _limiter_pairs(jabs_s: float, sweep_s: float) -> list[Scenario]:
+    """Response time (jabs) and end-to-end lag (sweep) at 120 Hz, with the per-set-point
+    limiter and with the staircase it replaced, run back to back (before, after, before,
+    after) so the difference is read against the run-to-run noise."""
+    return [
+        Scenario(f"{name}{suffix}", 120.0, motion, 0.5, window, analyze=True, staircase=stair)
+        for name, motion, window in (("jabs-120", "jabs", jabs_s), ("sweep-120", "sweep", sweep_s))
+        for suffix, stair in (("-before", True), ("", False))
     ]
 
 
@@ -245,6 +261,10 @@ class RunResult:
     safety_causes: list[str] = field(default_factory=list)  # transitions in the window
     stall_spans_ns: list[tuple[int, int]] = field(default_factory=list)  # all, (begin, end)
     stall_probe_priority: int = 0
+    # Per arm, over the servoL stream each controller received in the window (split at stops):
+    # the largest step between consecutive set-points (mm) and implied acceleration (m/s^2).
+    max_step_mm: dict[str, float] = field(default_factory=dict)
+    max_accel_m_s2: dict[str, float] = field(default_factory=dict)
 
     @property
     def stalls_ms(self) -> list[float]:
@@ -303,6 +323,22 @@ class Packetiser:
             for arm, target in self._pending.items():
                 self._forward[arm](target)
             self._pending.clear()
+
+
+class _Staircase:
+    """Stands in for the writer's `SetpointLimiter`: every set-point is the newest target as
+    it is (what the writer sent before the per-set-point limits), for the before/after rows."""
+
+    seeded = True
+
+    def seed(self, pose: Pose6) -> None:
+        pass
+
+    def unseed(self) -> None:
+        pass
+
+    def step(self, target: Pose6) -> Pose6:
+        return target
 
 
 def paper_packet_hz(sc: Scenario) -> float:
@@ -398,6 +434,9 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
         raise RuntimeError(f"the daemon exited at start (exit code {task.result()})")
     packetiser: asyncio.Task[None] | None = None
     try:
+        if sc.staircase:
+            for writer in service.writers.values():
+                writer._limiter = _Staircase()  # type: ignore[assignment]  # bench-only
         if sc.paper:
             packetiser = asyncio.create_task(
                 Packetiser(dict(service.writers), paper_packet_hz(sc)).run(), name="packetiser"
@@ -607,6 +646,9 @@ def run_scenario(sc: Scenario, hosts: Sequence[str], workdir: Path) -> RunResult
             if handed is not None:
                 res.to_writer_ms.append((handed - sp.frame_received_ns) / 1e6)
                 res.writer_ms.append((sp.sent_ns - handed) / 1e6)
+        step_m, accel = servo_stream_limits(ur_paths[arm], t0_ns, t1_ns, dt_s=1.0 / 500.0)
+        res.max_step_mm[arm] = step_m * 1e3
+        res.max_accel_m_s2[arm] = accel
         receipts = _controller_receipts(ur_paths[arm], t0_ns - 1_000_000_000, t1_ns + 10**9)
         wire, skipped, unmatched = wire_to_wire(extract.setpoints[arm], sent, receipts)
         res.wire_ms += wire
@@ -660,6 +702,32 @@ def _controller_receipts(path: Path, lo_ns: int, hi_ns: int) -> dict[Pose6, list
                 key: Pose6 = (pose[0], pose[1], pose[2], pose[3], pose[4], pose[5])
                 out.setdefault(key, []).append(t)
     return out
+
+
+def servo_stream_limits(path: Path, lo_ns: int, hi_ns: int, dt_s: float) -> tuple[float, float]:
+    """The largest step between consecutive servoL set-points (m) and the largest implied
+    acceleration ``|p[k+1] - 2 p[k] + p[k-1]| / dt**2`` (m/s^2) a controller received in
+    ``[lo_ns, hi_ns]``, the stream split at every other command (a stop restarts it)."""
+    streams: list[list[list[float]]] = [[]]
+    with open(path, "rb") as fh:
+        for line in fh:
+            match = _UR_LINE.match(line)
+            if not match or not lo_ns <= int(match.group(1)) <= hi_ns:
+                continue
+            record = json.loads(line)
+            if record.get("cmd") == "servoL":
+                streams[-1].append(record["pose"][:3])
+            elif record.get("cmd") not in ("clear", "setWatchdog") and streams[-1]:
+                streams.append([])
+    step, accel = 0.0, 0.0
+    for stream in streams:
+        p = np.asarray(stream, dtype=np.float64)
+        if len(p) >= 2:
+            step = max(step, float(np.linalg.norm(np.diff(p, axis=0), axis=1).max()))
+        if len(p) >= 3:
+            second = np.linalg.norm(np.diff(p, 2, axis=0), axis=1).max()
+            accel = max(accel, float(second) / (dt_s * dt_s))
+    return step, accel
 
 
 @dataclass(frozen=True)
@@ -1115,6 +1183,68 @@ def rows_for(results: dict[str, RunResult], quick: bool) -> list[Row]:
             )
         )
     rows += _baseline_rows(results)
+    rows += _setpoint_limit_rows(results)
+    rows += _limiter_cost_rows(results)
+    return rows
+
+
+# The shipped limits (mapping.max_linear_speed / max_linear_accel) and servo period.
+V_MAX_M_S = 0.25
+A_MAX_M_S2 = 8.0
+SERVO_DT_S = 0.002
+
+
+def _setpoint_limit_rows(results: dict[str, RunResult]) -> list[Row]:
+    """Per scenario, from what both controllers received: the largest step between consecutive
+    servoL set-points and the largest implied acceleration. The staircase runs (the behaviour
+    before the per-set-point limits) and the paper's baseline are shown without a goal."""
+    rows: list[Row] = []
+    for key, res in results.items():
+        if not res.max_step_mm:
+            continue
+        judged = not (res.scenario.staircase or res.scenario.paper)
+        step, accel = max(res.max_step_mm.values()), max(res.max_accel_m_s2.values())
+        rows.append(
+            row(
+                f"largest set-point step at the controllers, {key}",
+                step,
+                "mm",
+                le=V_MAX_M_S * SERVO_DT_S * 1e3 + 0.01 if judged else None,
+                goal=None if judged else "(not limited per set-point: context)",
+                digits=4,
+            )
+        )
+        rows.append(
+            row(
+                f"largest implied acceleration at the controllers, {key}",
+                accel,
+                "m/s^2",
+                le=A_MAX_M_S2 * (1 + 1e-6) if judged else None,
+                goal=None if judged else "(not limited per set-point: context)",
+                digits=2,
+            )
+        )
+    return rows
+
+
+def _limiter_cost_rows(results: dict[str, RunResult]) -> list[Row]:
+    """What the per-set-point limits cost the operator at 120 Hz: response time (jabs) and
+    end-to-end lag (sweep), after minus before (the staircase), goal <= 1 ms each."""
+    rows: list[Row] = []
+    pairs = (("jabs-120", "response time mean", "response"), ("sweep-120", "end-to-end lag", "lag"))
+    for key, label, kind in pairs:
+        before, after = results.get(f"{key}-before"), results.get(key)
+        if before is None or after is None:
+            continue
+        if kind == "response":
+            b, a = summarize(before.response_ms).mean, summarize(after.response_ms).mean
+        else:
+            b, a = _mean(before.e2e_lag_ms.values()), _mean(after.e2e_lag_ms.values())
+        rows += [
+            row(f"{label} @120 Hz, staircase set-points (before)", b, "ms", digits=1),
+            row(f"{label} @120 Hz, per-set-point limits (after)", a, "ms", digits=1),
+            row(f"{label} @120 Hz, after - before", a - b, "ms", le=1.0, digits=1),
+        ]
     return rows
 
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import datetime as dt
+import functools
 import gc
 import os
 import signal
@@ -55,7 +56,7 @@ from teleop.realtime import reset_thread_priority, set_thread_priority
 from teleop.recorder import Recorder
 from teleop.settings import ArmSettings, Settings, settings_to_toml
 from teleop.tracking import FrameLimits, TrackingClient, TrackingStats
-from teleop.watchdog import Transition
+from teleop.watchdog import SafetyState, Transition
 
 log = get_logger("teleop.service")
 GIL_SWITCH_INTERVAL_S = 0.0002
@@ -224,6 +225,7 @@ class Service:
         self._occlusion_due = 0.0
         self.started = asyncio.Event()
         self.exit_code: int | None = None
+        self._writer_fault: str | None = None
 
     # -- public ----------------------------------------------------------------------------
 
@@ -311,7 +313,7 @@ class Service:
                     loop.remove_signal_handler(sig)
             if realtime:
                 reset_thread_priority()  # the thread outlives the daemon (tests, the demo)
-        self.exit_code = 0 if fault is None else 1
+        self.exit_code = 0 if fault is None and self._writer_fault is None else 1
         log.info("daemon stopped", exit_code=self.exit_code, reason=self._stop_reason or "fault")
         return self.exit_code
 
@@ -350,8 +352,21 @@ class Service:
                 limits=setpoint_limits(self.settings),
             )
             writer.set_action(self.engine.action(arm))
-            writer.start()
+            writer.start().add_done_callback(functools.partial(self._writer_ended, arm))
             self.writers[arm] = writer
+
+    def _writer_ended(self, arm: ArmName, future: asyncio.Future[None]) -> None:
+        """A writer's thread ended. Before a stop was asked for, that is a fault (an exception
+        the writer does not handle, e.g. a driver bug): both arms stop, the cause is logged
+        and recorded, and the daemon exits non-zero."""
+        if self._stop.is_set():
+            return
+        error = None if future.cancelled() else future.exception()
+        cause = f"{arm} arm writer ended: {error!r}" if error else f"{arm} arm writer ended"
+        log.error("arm writer failed", arm=arm, error=cause)
+        self._writer_fault = cause
+        self._apply(self.engine.on_fault(cause, self._now()))  # the other arm: protective stop
+        self.request_stop(cause)
 
     def _start_grippers(self) -> None:
         for arm, gripper in self._grippers.items():
@@ -548,7 +563,9 @@ class Service:
             self.metrics.recent_transitions.append(
                 f"{t.arm}: {t.from_state.value} -> {t.to_state.value} ({t.cause})"
             )
-            log.info(
+            # Leaving RUN for HALT or a protective stop is what a supervisor must see.
+            stopped = t.to_state in (SafetyState.HALT, SafetyState.PROTECTIVE_STOP)
+            (log.warning if stopped else log.info)(
                 "safety transition",
                 arm=t.arm,
                 from_state=t.from_state.value,
@@ -591,7 +608,7 @@ class Service:
 
     def _on_arm_link(self, arm: str, up: bool, reason: str) -> None:
         name: ArmName = "left" if arm == "left" else "right"
-        log.info("arm link", arm=name, up=up, reason=reason)
+        (log.info if up else log.warning)("arm link", arm=name, up=up, reason=reason)
         self._apply(self.engine.on_arm_link(name, up, self._now()))
 
     def _on_tracking_link(self, up: bool, reason: str) -> None:
