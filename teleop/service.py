@@ -420,8 +420,12 @@ class Service:
             self.request_stop(sig.name)
             return
         if sig == signal.SIGINT:
-            log.warning("second SIGINT: forcing exit")
+            log.warning("second SIGINT: forcing exit (arms stopped, recording closed)")
             self._halt_all_now()
+            if self.recorder is not None:
+                # Skip every wait but this one: without its footer and index the session file
+                # is only readable by a recovering reader.
+                self.recorder.close()
             os._exit(130)
 
     async def _guard(self, coro: Coroutine[Any, Any, None]) -> None:

@@ -126,7 +126,7 @@ class SimProcess:
         return self.proc.returncode
 
     def __enter__(self) -> SimProcess:
-        return self.start()
+        return self if self.proc is not None else self.start()  # started already: just own it
 
     def __exit__(
         self,
