@@ -337,7 +337,7 @@ class _Staircase:
     def unseed(self) -> None:
         pass
 
-    def step(self, target: Pose6) -> Pose6:
+    def step(self, target: Pose6, *_motion: object) -> Pose6:
         return target
 
 

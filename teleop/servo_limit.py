@@ -74,22 +74,41 @@ def braking_speed(distance: float, accel: float, dt: float) -> float:
 
 
 def limit_velocity(
-    error: Vec3, v_prev: Vec3, dt: float, v_max: float, a_max: float
+    error: Vec3,
+    v_prev: Vec3,
+    dt: float,
+    v_max: float,
+    a_max: float,
+    v_ref: Vec3 = _ZERO,
+    stop_error: Vec3 | None = None,
 ) -> tuple[float, float, float]:
-    """The next velocity that steers ``error`` (target - current) toward zero within limits.
+    """The next velocity that steers ``error`` (reference - current) toward zero within limits.
 
-    Desired: toward the target at ``min(v_max, distance / dt, braking_speed(distance))``. The
-    change from ``v_prev`` is capped at ``a_max * dt`` and the result's norm at ``v_max``
-    (radial scaling onto the ball is its nearest-point projection, so it never undoes the
-    acceleration cap when ``|v_prev| <= v_max``).
+    Desired: the reference's own velocity ``v_ref`` plus, toward it, ``min(v_max, distance /
+    dt, braking_speed(distance))``; with ``stop_error`` (where the moving reference will stop,
+    minus current) its component toward that point is capped by the braking curve of that
+    distance, so the stream can always stop there without overshooting it. The change from
+    ``v_prev`` is capped at ``a_max * dt`` and the result's norm at ``v_max`` (radial scaling
+    onto the ball is its nearest-point projection, so it never undoes the acceleration cap
+    when ``|v_prev| <= v_max``).
     """
     ex, ey, ez = error
     dist = math.sqrt(ex * ex + ey * ey + ez * ez)
+    wx, wy, wz = v_ref
     if dist > 0.0:
         k = min(v_max, dist / dt, braking_speed(dist, a_max, dt)) / dist
-        dx, dy, dz = ex * k - v_prev[0], ey * k - v_prev[1], ez * k - v_prev[2]
-    else:
-        dx, dy, dz = -v_prev[0], -v_prev[1], -v_prev[2]
+        wx, wy, wz = wx + ex * k, wy + ey * k, wz + ez * k
+    if stop_error is not None:
+        sx, sy, sz = stop_error
+        s_dist = math.sqrt(sx * sx + sy * sy + sz * sz)
+        if s_dist > 1e-12:
+            ux, uy, uz = sx / s_dist, sy / s_dist, sz / s_dist
+            excess = wx * ux + wy * uy + wz * uz - min(
+                s_dist / dt, braking_speed(s_dist, a_max, dt)
+            )
+            if excess > 0.0:
+                wx, wy, wz = wx - ux * excess, wy - uy * excess, wz - uz * excess
+    dx, dy, dz = wx - v_prev[0], wy - v_prev[1], wz - v_prev[2]
     dv = math.sqrt(dx * dx + dy * dy + dz * dz)
     max_dv = a_max * dt
     if dv > max_dv:
@@ -165,12 +184,16 @@ class SetpointLimiter:
         """Forget the state: the arm was stopped or its link restarted."""
         self._seeded = False
 
-    def step(self, target: Pose) -> Pose:
-        """The next set-point toward ``target`` ``(x, y, z, rx, ry, rz)``. Raises RuntimeError
+    def step(
+        self, target: Pose, velocity: Vec3 = _ZERO, stop_at: Vec3 | None = None
+    ) -> Pose:
+        """The next set-point toward ``target`` ``(x, y, z, rx, ry, rz)``, which moves at
+        ``velocity`` (m/s, base frame; zero for a target that stands still) until it stops at
+        ``stop_at`` (its position then; the stream never runs past it). Raises RuntimeError
         before :meth:`seed` and ValueError for a non-finite target (state unchanged)."""
         if not self._seeded:
             raise RuntimeError("SetpointLimiter.step before seed")
-        if self._at_rest_on_target and target == self._last_target:
+        if self._at_rest_on_target and target == self._last_target and velocity == _ZERO:
             return self._pose  # holding still: nothing to compute
         tx, ty, tz, trx, try_, trz = target
         if not all(math.isfinite(v) for v in target):
@@ -189,6 +212,8 @@ class SetpointLimiter:
             dt,
             lim.max_linear_speed,
             lim.max_linear_accel,
+            velocity,
+            None if stop_at is None else (stop_at[0] - x[0], stop_at[1] - x[1], stop_at[2] - x[2]),
         )
         self._v = v
         x = (x[0] + v[0] * dt, x[1] + v[1] * dt, x[2] + v[2] * dt)
@@ -225,3 +250,81 @@ class SetpointLimiter:
             x == (tx, ty, tz) and self._r is self._target_r and v == _ZERO and self._w == _ZERO
         )
         return pose
+
+
+class MovingReference:
+    """The reference the limiter follows between targets: the newest target, carried on at
+    the targets' own velocity for at most one frame interval (a first-order hold).
+
+    Targets arrive once per tracking frame (every 8-17 ms) while set-points go out every 2 ms.
+    Held still between frames, a target that moves with the hand makes the limited stream
+    brake toward each frame's target and fall behind: at 120 Hz about 6 ms more lag on a
+    smooth sweep than the old staircase, which jumped to each target at once. Carried on at
+    its velocity (the last two targets' difference over their receive times, capped at the
+    speed limit), the reference moves as the hand did, and the limiter follows it without
+    braking; the limits still bound every set-point. The carry stops after one frame interval
+    (at most ``max_horizon_s``), and the limiter keeps the stream able to stop where the
+    carried reference will stop (`limit_velocity`'s ``stop_error``), so a hand that stops is
+    overshot by at most what the last frame's carry added (0.25 m/s x 8.3 ms = 2 mm at the
+    limit and 120 Hz; under 1 mm in the simulated jabs), undone by the next frame.
+    A held target (FREEZE) or a gap longer than ``max_gap_s`` between targets has no velocity.
+    Pure: times are arguments (ns).
+    """
+
+    def __init__(
+        self,
+        dt: float,
+        max_speed: float,
+        *,
+        max_horizon_s: float = 0.025,
+        max_gap_s: float = 0.05,
+    ) -> None:
+        self._dt = dt
+        self._max_speed = max_speed
+        self._max_horizon_s = max_horizon_s
+        self._max_gap_ns = int(max_gap_s * 1e9)
+        self._pose: Pose | None = None
+        self._t_ns = 0
+        self._v: Vec3 = _ZERO
+        self._horizon = 0  # slots the reference moves on after its target arrived
+        self._slots = 0
+
+    def new_target(self, pose: Pose, t_ns: int) -> None:
+        """A new target, received at ``t_ns``."""
+        last, gap_ns = self._pose, t_ns - self._t_ns
+        self._v, self._horizon = _ZERO, 0
+        if last is not None and 0 < gap_ns <= self._max_gap_ns:
+            inv = 1e9 / gap_ns
+            v = ((pose[0] - last[0]) * inv, (pose[1] - last[1]) * inv, (pose[2] - last[2]) * inv)
+            speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+            if speed > self._max_speed:
+                f = self._max_speed / speed
+                v = (v[0] * f, v[1] * f, v[2] * f)
+            self._v = v
+            self._horizon = int(min(gap_ns / 1e9, self._max_horizon_s) / self._dt)
+        self._pose, self._t_ns, self._slots = pose, t_ns, 0
+
+    def hold(self) -> None:
+        """The target is held (FREEZE): no velocity from now on."""
+        self._v, self._horizon = _ZERO, 0
+
+    def reset(self) -> None:
+        """Forget the targets (a stop, a reconnect): the next one has no velocity."""
+        self._pose, self._v, self._horizon = None, _ZERO, 0
+
+    def next(self) -> tuple[Pose, Vec3, Vec3]:
+        """The reference for the next set-point, its velocity and the position where it will
+        stop (call once per slot)."""
+        pose = self._pose
+        if pose is None:
+            raise RuntimeError("MovingReference.next before any target")
+        v = self._v
+        carried = self._horizon * self._dt
+        end = (pose[0] + v[0] * carried, pose[1] + v[1] * carried, pose[2] + v[2] * carried)
+        if self._slots >= self._horizon:
+            return (*end, pose[3], pose[4], pose[5]), _ZERO, end
+        self._slots += 1
+        k = self._slots * self._dt
+        ref = (pose[0] + v[0] * k, pose[1] + v[1] * k, pose[2] + v[2] * k)
+        moving = v if self._slots < self._horizon else _ZERO
+        return (*ref, pose[3], pose[4], pose[5]), moving, end

@@ -55,7 +55,7 @@ from teleop.errors import ArmCommandError, ArmConnectionError, ArmError, Protect
 from teleop.frames import Pose
 from teleop.logs import get_logger
 from teleop.realtime import set_thread_priority
-from teleop.servo_limit import SetpointLimiter, SetpointLimits
+from teleop.servo_limit import MovingReference, SetpointLimiter, SetpointLimits
 
 ArmAction = Literal["stream", "hold", "servo_stop", "protective_stop"]
 _STOP_ACTIONS: frozenset[ArmAction] = frozenset({"servo_stop", "protective_stop"})
@@ -103,6 +103,8 @@ class ArmWriter:
         self.period_s = 1.0 / rate_hz
         base = limits if limits is not None else SetpointLimits()
         self._limiter = SetpointLimiter(replace(base, dt=self.period_s))
+        self._reference = MovingReference(self.period_s, base.max_linear_speed)
+        self._reference_seq = -1
         self.stats = WriterStats()
         self._loop = loop
         self._on_setpoint = on_setpoint
@@ -411,7 +413,7 @@ class ArmWriter:
                 slot_taken = slot_taken or send
             handled_seq, handled_action = seq, action
             if send:
-                sent = self._send_slot(action, target)
+                sent = self._send_slot(action, target, seq)
                 if sent is not None and target is not None and seq != sent_seq:
                     sent_seq = seq
                     self.stats.setpoints += 1
@@ -435,12 +437,12 @@ class ArmWriter:
             if not pending or slot_taken:
                 self._wake.wait(max(0.0, (deadline - time.monotonic_ns()) / 1e9))
 
-    def _send_slot(self, action: ArmAction, target: Target | None) -> Pose | None:
+    def _send_slot(self, action: ArmAction, target: Target | None, seq: int) -> Pose | None:
         """One slot's command; the servo set-point sent, or None when none went out."""
         if self._safety_stopped:
             return None
         try:
-            return self._command(action, target)
+            return self._command(action, target, seq)
         except ProtectiveStopError as exc:
             self._safety_stopped = True
             self._servoing = False
@@ -451,22 +453,31 @@ class ArmWriter:
                 self._target = None
             return None
 
-    def _command(self, action: ArmAction, target: Target | None) -> Pose | None:
+    def _command(self, action: ArmAction, target: Target | None, seq: int) -> Pose | None:
         """This slot's call to the driver; the servo set-point when one went out.
 
         Streaming goes through the limiter: the set-point is one period of limited motion
-        toward the newest target, from the previous set-point; the first one after a stop, a
-        reconnect or a recovery starts at rest from the TCP pose the controller reports now.
+        toward the newest target (carried on at its velocity for up to a frame interval while
+        streaming: `teleop.servo_limit.MovingReference`), from the previous set-point; the
+        first one after a stop, a reconnect or a recovery starts at rest from the TCP pose the
+        controller reports now.
         """
         if action in ("stream", "hold"):
             self._stop_sent = None
             if target is None:
                 self.driver.kick_watchdog()
                 return None
-            limiter = self._limiter
+            limiter, reference = self._limiter, self._reference
             if not limiter.seeded:
                 limiter.seed(self.driver.read_telemetry().tcp_pose)
-            pose = limiter.step(target.pose)
+                reference.reset()
+            if seq != self._reference_seq:
+                self._reference_seq = seq
+                reference.new_target(target.pose, target.frame_received_ns)
+            if action == "hold":
+                reference.hold()
+            goal, velocity, stop_at = reference.next()
+            pose = limiter.step(goal, velocity, stop_at)
             self.driver.servo(pose, self.period_s)
             self._servoing = True
             self.stats.servo_calls += 1

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from teleop.frames import Pose
 from teleop.rotations import mat_to_rv, mul_t, rv_to_mat
-from teleop.servo_limit import SetpointLimiter, SetpointLimits, braking_speed
+from teleop.servo_limit import MovingReference, SetpointLimiter, SetpointLimits, braking_speed
 
 LIMITS = SetpointLimits()  # the settings' defaults: 0.25 m/s, 8 m/s^2, 1 rad/s, 10 rad/s^2
 DT = LIMITS.dt
@@ -206,3 +206,99 @@ def test_property_a_static_target_is_reached_exactly(start: Pose, target: Pose) 
     assert float(np.linalg.norm(rest)) < 1e-9
     end = rv_to_mat(tuple(poses[-1, 3:]))
     assert np.linalg.norm(mat_to_rv(mul_t(rv_to_mat(target[3:]), end))) < 1e-9
+
+
+# ------------------------------------------------------------------ the moving reference
+
+FRAME_NS = 8_333_333  # 120 Hz
+
+
+def _follow(positions_m: list[float], carry: bool = True) -> np.ndarray:
+    """Stream set-points for targets on the x axis, one per 120 Hz frame (frame i at
+    i * 8.33 ms), through the writer's pair (`MovingReference` + `SetpointLimiter`); returns
+    the x (m) of the set-point of each 2 ms slot k (at (k + 1) * 2 ms)."""
+    limiter = SetpointLimiter(LIMITS)
+    reference = MovingReference(DT, LIMITS.max_linear_speed)
+    limiter.seed((positions_m[0], *HOME[1:]))
+    xs: list[float] = []
+    frame = -1
+    slot_ns = int(DT * 1e9)
+    for k in range(len(positions_m) * FRAME_NS // slot_ns):
+        now_ns = k * slot_ns
+        while (frame + 1) * FRAME_NS <= now_ns:
+            frame += 1
+            reference.new_target((positions_m[frame], *HOME[1:]), frame * FRAME_NS)
+        goal, velocity, stop_at = reference.next()
+        if not carry:  # the target held still between frames
+            goal, velocity, stop_at = (positions_m[frame], *HOME[1:]), (0.0, 0.0, 0.0), None
+        xs.append(limiter.step(goal, velocity, stop_at)[0])
+    return np.array(xs)
+
+
+def test_a_steadily_moving_target_is_followed_without_braking_lag() -> None:
+    """0.1 m/s in 120 Hz frames: carried on between frames, the reference keeps the stream
+    within about half a frame's motion of the hand (what the old staircase's zero-order hold
+    lagged on average); held still, the stream brakes toward each frame's target and lags
+    more."""
+    u = 0.1
+    frames = [u * i * FRAME_NS / 1e9 for i in range(120)]
+    t = (np.arange(len(frames) * FRAME_NS // int(DT * 1e9)) + 1) * DT
+    steady = t > 0.3
+    lag_carried = float(np.mean(u * t[steady] - _follow(frames)[steady]))
+    lag_held = float(np.mean(u * t[steady] - _follow(frames, carry=False)[steady]))
+    half_frame_m = 0.5 * u * FRAME_NS / 1e9
+    assert lag_carried < 1.2 * half_frame_m < 2 * half_frame_m < lag_held, (lag_carried, lag_held)
+
+
+def test_a_target_that_stops_is_overshot_by_less_than_a_frame_of_motion() -> None:
+    u = 0.2
+    moving = [u * i * FRAME_NS / 1e9 for i in range(60)]
+    frames = moving + [moving[-1]] * 60
+    xs = _follow(frames)
+    overshoot = float(xs.max()) - moving[-1]
+    assert overshoot <= u * FRAME_NS / 1e9, overshoot
+    assert xs[-1] == pytest.approx(moving[-1], abs=1e-9)  # and back on the target
+
+
+def test_reference_without_history_or_after_a_gap_has_no_velocity() -> None:
+    reference = MovingReference(DT, 0.25)
+    with pytest.raises(RuntimeError):
+        reference.next()
+    reference.new_target(HOME, 0)
+    assert reference.next()[1] == (0.0, 0.0, 0.0)
+    moved: Pose = (HOME[0] + 0.001, *HOME[1:])
+    reference.new_target(moved, 100_000_000)  # 100 ms later: a gap, not motion
+    assert reference.next()[1] == (0.0, 0.0, 0.0)
+    reference.new_target(HOME, 108_000_000)  # 1 mm in 8 ms: 0.125 m/s toward -x
+    _, velocity, stop_at = reference.next()
+    assert velocity[0] == pytest.approx(-0.125)
+    assert stop_at[0] == pytest.approx(HOME[0] - 0.125 * 0.008, abs=1e-12)
+    reference.hold()
+    assert reference.next()[1] == (0.0, 0.0, 0.0)
+    reference.new_target((HOME[0] + 1.0, *HOME[1:]), 116_000_000)  # a jump: capped speed
+    assert np.linalg.norm(reference.next()[1]) == pytest.approx(0.25)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.floats(-0.02, 0.02), min_size=2, max_size=80),
+    st.lists(st.integers(2_000_000, 60_000_000), min_size=80, max_size=80),
+)
+def test_property_the_moving_reference_never_breaks_the_limits(
+    steps_m: list[float], gaps_ns: list[int]
+) -> None:
+    """Targets stepping up to 20 mm at irregular intervals (2-60 ms), carried on at their
+    velocity between frames: every set-point still within the speed and acceleration limits."""
+    limiter = SetpointLimiter(LIMITS)
+    reference = MovingReference(DT, LIMITS.max_linear_speed)
+    limiter.seed(HOME)
+    poses: list[Pose] = [HOME]
+    x, t_ns = HOME[0], 0
+    for step, gap in zip(steps_m, gaps_ns, strict=False):
+        x += step
+        t_ns += gap
+        reference.new_target((x, HOME[1] + step, HOME[2], *HOME[3:]), t_ns)
+        for _ in range(max(1, gap // 2_000_000)):
+            goal, velocity, stop_at = reference.next()
+            poses.append(limiter.step(goal, velocity, stop_at))
+    _check_stream(np.array(poses))
