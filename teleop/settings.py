@@ -113,11 +113,28 @@ class ArmSettings(_Model):
         return self
 
 
-class ArmsSettings(_Model):
-    """Both arms; the left hand drives the left arm."""
+DEFAULT_ARM_HOSTS = {"left": "127.0.0.1", "right": "127.0.0.2"}  # the built-in simulators
 
-    left: ArmSettings = ArmSettings(host="127.0.0.1")
-    right: ArmSettings = ArmSettings(host="127.0.0.2")
+
+class ArmsSettings(_Model):
+    """Both arms; the left hand drives the left arm. An arm's host defaults per arm."""
+
+    left: ArmSettings = ArmSettings(host=DEFAULT_ARM_HOSTS["left"])
+    right: ArmSettings = ArmSettings(host=DEFAULT_ARM_HOSTS["right"])
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_hosts(cls, data: Any) -> Any:
+        """``[arms.left]`` without ``host`` means the left arm's default host (every key is
+        optional); ``ArmSettings`` alone has no default, as it does not know its arm."""
+        if not isinstance(data, dict):
+            return data
+        filled = dict(data)
+        for arm, host in DEFAULT_ARM_HOSTS.items():
+            table = filled.get(arm)
+            if isinstance(table, dict) and "host" not in table:
+                filled[arm] = {**table, "host": host}
+        return filled
 
     @model_validator(mode="after")
     def _check(self) -> ArmsSettings:

@@ -1,6 +1,9 @@
 """Settings: validation, clear errors, and the shipped settings.toml."""
 
+import tomllib
+from copy import deepcopy
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -17,8 +20,6 @@ def test_shipped_settings_file_is_the_defaults() -> None:
 
 def test_effective_settings_round_trip_through_toml() -> None:
     """The TOML that check-config prints reads back to the same settings."""
-    import tomllib
-
     settings = settings_from_dict(
         {"mapping": {"gain": 2.0}, "arms": {"left": {"host": "10.0.0.5"}}}
     )
@@ -70,3 +71,44 @@ def test_settings_are_frozen() -> None:
     settings = Settings()
     with pytest.raises(Exception, match="frozen"):
         settings.mapping.gain = 3.0
+
+
+def test_arm_table_without_host_uses_that_arms_default(tmp_path: Path) -> None:
+    """`[arms.left]` with only `servo_rate_hz` is valid: each arm's host defaults per arm."""
+    path = tmp_path / "partial.toml"
+    path.write_text("[arms.left]\nservo_rate_hz = 400\n", encoding="utf-8")
+    settings = load_settings(path)
+    assert settings.arms.left.servo_rate_hz == 400.0
+    assert settings.arms.left.host == "127.0.0.1"
+    assert settings.arms.right.host == "127.0.0.2"
+    only_right = settings_from_dict({"arms": {"right": {"backend": "sim"}, "left": {}}})
+    assert (only_right.arms.left.host, only_right.arms.right.host) == ("127.0.0.1", "127.0.0.2")
+
+
+def _leaf_paths(data: dict[str, Any], prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    paths: list[tuple[str, ...]] = []
+    for key, value in data.items():
+        path = (*prefix, key)
+        paths.append(path)
+        if isinstance(value, dict):
+            paths.extend(_leaf_paths(value, path))
+    return paths
+
+
+def _without(data: dict[str, Any], path: tuple[str, ...]) -> dict[str, Any]:
+    copy = deepcopy(data)
+    table = copy
+    for key in path[:-1]:
+        table = table[key]
+    del table[path[-1]]
+    return copy
+
+
+def test_every_key_and_table_of_the_shipped_file_is_optional() -> None:
+    """Dropping any one key or table of settings.toml leaves valid settings equal to the defaults
+    (the file states the defaults, and it says every key is optional)."""
+    data = tomllib.loads((REPO / "settings.toml").read_text(encoding="utf-8"))
+    paths = _leaf_paths(data)
+    assert ("arms", "left", "host") in paths
+    for path in paths:
+        assert settings_from_dict(_without(data, path)) == Settings(), ".".join(path)
