@@ -5,55 +5,70 @@ Protocol: the client sends one JSON object per line, ``{"cmd": "halt"}`` (``halt
 
     {"ok": true, "state": "HALT", "message": "halted", ...}
 
-A connection may carry several requests; each is answered in order. Anything malformed gets
+A connection may carry several requests; each is answered in order. A request is exactly one
+object with one string field ``cmd``; anything else gets
 ``{"ok": false, "state": null, "message": "<what is wrong>"}`` and never reaches the daemon's
-handler: invalid UTF-8 or JSON, a non-object, a missing or unknown ``cmd``. A line longer than
-``MAX_REQUEST_BYTES`` is answered with an error and the connection is closed, as is a client
-that sends nothing within ``read_timeout_s``.
+handler (`parse_request` decides): invalid UTF-8, a NUL byte, an empty line, invalid JSON
+(NaN/Infinity and duplicate fields included), nesting deeper than ``MAX_NESTING``, a
+non-object, a missing or non-string ``cmd``, any other field, an unknown command. A line longer
+than ``MAX_REQUEST_BYTES`` is answered with an error and the connection is closed (after what
+the client still sends is read and dropped, so the answer is not lost to a connection reset),
+as is a client that sends nothing within ``read_timeout_s``. The server keeps serving either
+way.
 
-The socket file is created with mode 0600 (bound under a temporary name, restricted, then
-renamed into place, so it is never reachable with looser permissions); a stale socket left by
-a crashed daemon is replaced, a live one or any other kind of file is refused. ``close()``
-removes the file if it is still ours.
+Who may command the daemon: the socket file is created with mode 0600 (bound under a temporary
+name, restricted, then renamed into place, so it is never reachable with looser permissions),
+so only the daemon's user (and root) can connect; on Linux the server also checks each peer's
+credentials (``SO_PEERCRED``) and refuses any other uid, should the file mode ever be loosened.
+A stale socket left by a crashed daemon is replaced, a live one or any other kind of file is
+refused. ``close()`` removes the file if it is still ours.
 
 ``send_command`` is the synchronous client the ``teleop halt|resume|reset|status`` commands
-use; it raises ``DaemonNotRunningError`` (a ``ConnectionError``) when no daemon listens.
+use; it raises ``DaemonNotRunningError`` (a ``ConnectionError``) when no daemon listens. The
+client side needs no asyncio: the module imports it only where the server uses it, so the
+operator commands start quickly.
 """
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import errno
-import inspect
 import json
 import logging
 import os
-import secrets
 import socket
 import stat
+import struct
 import time
 from collections.abc import Awaitable, Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from teleop.errors import TeleopError
 
+if TYPE_CHECKING:
+    import asyncio  # imported where the server runs: the client must start fast
+
 __all__ = [
     "COMMANDS",
+    "MAX_NESTING",
     "MAX_REQUEST_BYTES",
+    "MAX_SOCKET_PATH_BYTES",
     "ControlError",
     "ControlServer",
     "DaemonNotRunningError",
     "Handler",
+    "RequestError",
     "default_socket_path",
+    "parse_request",
     "send_command",
 ]
 
 COMMANDS: tuple[str, ...] = ("halt", "resume", "reset", "status")
 MAX_REQUEST_BYTES = 4096  # longest accepted request line, newline excluded
+MAX_NESTING = 32  # deepest [ / { nesting parsed at all (a valid request has 1)
 MAX_RESPONSE_BYTES = 1 << 20  # the client refuses longer answers
-_SUN_PATH_MAX = 107  # sockaddr_un.sun_path is 108 bytes including the terminating NUL
+MAX_SOCKET_PATH_BYTES = 107  # sockaddr_un.sun_path is 108 bytes including the terminating NUL
 
 Handler = Callable[[str], Awaitable[Mapping[str, Any]] | Mapping[str, Any]]
 
@@ -68,6 +83,10 @@ class DaemonNotRunningError(ControlError, ConnectionError):
     """No teleop daemon is listening on the control socket."""
 
 
+class RequestError(ControlError):
+    """A malformed request line; the message says what is wrong (it is sent to the client)."""
+
+
 def default_socket_path() -> Path:
     """``$XDG_RUNTIME_DIR/teleop.sock`` if that dir exists, else ``/tmp/teleop-<uid>.sock``."""
     runtime = os.environ.get("XDG_RUNTIME_DIR")
@@ -77,15 +96,157 @@ def default_socket_path() -> Path:
 
 
 def _check_path_length(path: Path) -> None:
-    if len(os.fsencode(path)) > _SUN_PATH_MAX:
+    if len(os.fsencode(path)) > MAX_SOCKET_PATH_BYTES:
         raise ControlError(
-            f"control socket path {str(path)!r} is longer than {_SUN_PATH_MAX} bytes, the limit "
-            "of a Unix socket address; choose a shorter path"
+            f"control socket path {str(path)!r} is longer than {MAX_SOCKET_PATH_BYTES} bytes, "
+            "the limit of a Unix socket address; choose a shorter path"
         )
 
 
 def _error(message: str) -> dict[str, Any]:
     return {"ok": False, "state": None, "message": message}
+
+
+_EXAMPLE = '{"cmd": "status"}'
+_JSON_WHITESPACE = " \t\r\n"
+
+
+def _shown(value: str, limit: int = 40) -> str:
+    """``repr(value)``, cut to about ``limit`` characters (client text echoed in a reply)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 4] + "...'"
+
+
+def _json_type(value: object) -> str:
+    if isinstance(value, dict):
+        return "an object"
+    if isinstance(value, list):
+        return "an array"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, int | float):
+        return "a number"
+    return "null"
+
+
+def _nesting_depth(text: str) -> int:
+    """The deepest ``[``/``{`` nesting of JSON-ish text, brackets inside strings ignored."""
+    depth = deepest = 0
+    in_string = escaped = False
+    for char in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif char == "\\":
+                escaped = True
+            elif char == '"':
+                in_string = False
+        elif char == '"':
+            in_string = True
+        elif char in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif char in "]}":
+            depth = max(depth - 1, 0)
+    return deepest
+
+
+class _DuplicateField(Exception):
+    def __init__(self, key: str) -> None:
+        super().__init__(key)
+        self.key = key
+
+
+def _object_without_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    obj: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in obj:
+            raise _DuplicateField(key)
+        obj[key] = value
+    return obj
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not JSON")
+
+
+def parse_request(line: bytes) -> str:
+    """The command of one request line (its newline may be included), else RequestError.
+
+    A request is a JSON object with exactly one field, ``"cmd"``, naming one of `COMMANDS`.
+    The message of the RequestError is the reply the client gets.
+    """
+    if line.endswith(b"\n"):
+        line = line[:-1]
+    if len(line) > MAX_REQUEST_BYTES:
+        raise RequestError(f"request longer than {MAX_REQUEST_BYTES} bytes; closing")
+    try:
+        text = line.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        bad = line[exc.start : exc.start + 1].hex()
+        raise RequestError(
+            f"request is not valid UTF-8 (byte 0x{bad} at offset {exc.start}: {exc.reason})"
+        ) from None
+    nul = text.find("\x00")
+    if nul >= 0:
+        raise RequestError(f"request contains a NUL byte at offset {nul}")
+    if not text.strip(_JSON_WHITESPACE):
+        raise RequestError(f"empty request; send a JSON object like {_EXAMPLE}")
+    # json's parser recurses once per level: bound the depth before parsing (cheaply: count
+    # the brackets first, scan only when there are many).
+    if text.count("[") + text.count("{") > MAX_NESTING and _nesting_depth(text) > MAX_NESTING:
+        raise RequestError(
+            f"request nested more than {MAX_NESTING} levels deep; send a JSON object like "
+            f"{_EXAMPLE}"
+        )
+    try:
+        request = json.loads(
+            text, object_pairs_hook=_object_without_duplicates, parse_constant=_reject_constant
+        )
+    except json.JSONDecodeError as exc:
+        raise RequestError(f"invalid JSON: {exc.msg} at column {exc.colno}") from None
+    except _DuplicateField as exc:
+        raise RequestError(f"invalid request: field {_shown(exc.key)} appears twice") from None
+    except RecursionError:
+        raise RequestError(
+            f"request nested too deeply; send a JSON object like {_EXAMPLE}"
+        ) from None
+    except ValueError as exc:  # NaN/Infinity, an integer with too many digits
+        raise RequestError(f"invalid JSON: {exc}") from None
+    if not isinstance(request, dict):
+        raise RequestError(
+            f"request must be a JSON object like {_EXAMPLE}, not {_json_type(request)}"
+        )
+    expected = ", ".join(COMMANDS)
+    if "cmd" not in request:
+        raise RequestError(f'request needs a string "cmd"; one of {expected}')
+    cmd = request["cmd"]
+    if not isinstance(cmd, str):
+        raise RequestError(
+            f'request needs a string "cmd"; one of {expected} (got {_json_type(cmd)})'
+        )
+    extra = sorted(key for key in request if key != "cmd")
+    if extra:
+        shown = ", ".join(_shown(key) for key in extra[:3]) + (", ..." if len(extra) > 3 else "")
+        noun = "field" if len(extra) == 1 else "fields"
+        raise RequestError(f'unknown {noun} {shown} in request; only "cmd" is allowed')
+    if cmd not in COMMANDS:
+        raise RequestError(f"unknown command {_shown(cmd)}; expected one of {expected}")
+    return cmd
+
+
+def _peer_uid(writer: asyncio.StreamWriter) -> int | None:
+    """The uid of the process at the other end (Linux ``SO_PEERCRED``), None where unknown."""
+    peercred = getattr(socket, "SO_PEERCRED", None)
+    sock = writer.get_extra_info("socket")
+    if peercred is None or sock is None:
+        return None
+    size = struct.calcsize("3i")
+    creds = sock.getsockopt(socket.SOL_SOCKET, peercred, size)
+    _pid, uid, _gid = struct.unpack("3i", creds[:size])
+    return int(uid)
 
 
 class ControlServer:
@@ -133,6 +294,8 @@ class ControlServer:
 
         Raises ControlError when the path is unusable or another daemon already listens on it.
         """
+        import asyncio
+
         if self._server is not None:
             raise ControlError(f"control server on {self.path} is already started")
         path = self.path
@@ -140,7 +303,7 @@ class ControlServer:
         if not path.parent.is_dir():
             raise ControlError(f"directory of the control socket {str(path.parent)!r} is missing")
         await self._remove_stale(path)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}")
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{os.urandom(4).hex()}")
         _check_path_length(tmp)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
@@ -166,6 +329,8 @@ class ControlServer:
 
     async def close(self) -> None:
         """Stop serving, end open connections and remove the socket file. Idempotent."""
+        import asyncio
+
         server, self._server = self._server, None
         if server is None:
             return
@@ -180,6 +345,8 @@ class ControlServer:
     # -- internals -----------------------------------------------------------------------
 
     async def _remove_stale(self, path: Path) -> None:
+        import asyncio
+
         try:
             info = os.lstat(path)
         except FileNotFoundError:
@@ -219,15 +386,21 @@ class ControlServer:
     async def _serve_client(
         self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
     ) -> None:
+        import asyncio
+
         task = asyncio.current_task()
         assert task is not None
-        if len(self._clients) >= self.max_clients:
+        refusal = self._refusal(writer)
+        if refusal is None and len(self._clients) >= self.max_clients:
+            refusal = f"busy: already {self.max_clients} clients connected"
+        if refusal is not None:
             # Read the pending request first (briefly): closing with unread data makes the
             # kernel reset the connection, and the client might never see the answer.
             with contextlib.suppress(TimeoutError, ValueError, ConnectionError):
                 async with asyncio.timeout(0.2):
                     await reader.readline()
-            await self._send(writer, _error(f"busy: already {self.max_clients} clients connected"))
+            with contextlib.suppress(TimeoutError, ConnectionError):
+                await self._send(writer, _error(refusal))
             await self._close_writer(writer)
             return
         self._clients.add(task)
@@ -241,7 +414,21 @@ class ControlServer:
             self._clients.discard(task)
             await self._close_writer(writer)
 
+    def _refusal(self, writer: asyncio.StreamWriter) -> str | None:
+        """Why this peer may not command the daemon (another uid than ours or root), or None."""
+        try:
+            uid = _peer_uid(writer)
+        except OSError as exc:
+            log.warning("control connection refused: peer credentials unknown (%s)", exc)
+            return "permission denied: the peer's credentials cannot be read"
+        if uid is None or uid in (os.geteuid(), 0):
+            return None
+        log.warning("control connection refused: peer uid %d is not the daemon's user", uid)
+        return f"permission denied: uid {uid} may not command this daemon"
+
     async def _requests(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        import asyncio
+
         while True:
             try:
                 async with asyncio.timeout(self.read_timeout_s):
@@ -256,6 +443,7 @@ class ControlServer:
                 await self._send(
                     writer, _error(f"request longer than {MAX_REQUEST_BYTES} bytes; closing")
                 )
+                await self._drain_input(reader, writer)
                 return
             if not line:
                 return  # EOF
@@ -263,27 +451,41 @@ class ControlServer:
             if not line.endswith(b"\n"):
                 return  # a final unterminated line: the client has shut down its side
 
+    async def _drain_input(
+        self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
+        """End our side, then drop what the client still sends (briefly, at most 1 MiB).
+
+        Closing a Unix socket with unread input resets the connection: a client still sending
+        would get EPIPE instead of the answer already written to it.
+        """
+        import asyncio
+
+        with contextlib.suppress(TimeoutError, ConnectionError, OSError):
+            if writer.can_write_eof():
+                writer.write_eof()
+            async with asyncio.timeout(0.5):
+                dropped = 0
+                while dropped < 1 << 20:
+                    chunk = await reader.read(65536)
+                    if not chunk:
+                        break
+                    dropped += len(chunk)
+
     async def _respond(self, line: bytes) -> dict[str, Any]:
+        import asyncio
+
         try:
-            text = line.decode("utf-8")
-        except UnicodeDecodeError:
-            return _error("request is not valid UTF-8")
-        if not text.strip():
-            return _error('empty request; send a JSON object like {"cmd": "status"}')
-        try:
-            request = json.loads(text)
-        except json.JSONDecodeError as exc:
-            return _error(f"invalid JSON: {exc.msg} at column {exc.colno}")
-        if not isinstance(request, dict):
-            return _error('request must be a JSON object like {"cmd": "status"}')
-        cmd = request.get("cmd")
-        if not isinstance(cmd, str):
-            return _error('request needs a string "cmd"; one of ' + ", ".join(COMMANDS))
-        if cmd not in COMMANDS:
-            return _error(f"unknown command {cmd!r}; expected one of {', '.join(COMMANDS)}")
+            cmd = parse_request(line)
+        except RequestError as exc:
+            log.debug("control: malformed request refused: %s", exc)
+            return _error(str(exc))
+        except Exception as exc:  # a bug in the parser must not end the connection
+            log.exception("control: cannot parse a request")
+            return _error(f"internal error parsing the request: {type(exc).__name__}")
         try:
             result = self._handler(cmd)
-            if inspect.isawaitable(result):
+            if isinstance(result, Awaitable):
                 async with asyncio.timeout(self.handler_timeout_s):
                     result = await result
         except TimeoutError:
@@ -302,6 +504,8 @@ class ControlServer:
         return response
 
     async def _send(self, writer: asyncio.StreamWriter, response: dict[str, Any]) -> None:
+        import asyncio
+
         try:
             data = json.dumps(response, separators=(",", ":"), allow_nan=False)
         except (TypeError, ValueError) as exc:
@@ -312,6 +516,8 @@ class ControlServer:
             await writer.drain()
 
     async def _close_writer(self, writer: asyncio.StreamWriter) -> None:
+        import asyncio
+
         writer.close()
         with contextlib.suppress(Exception, asyncio.CancelledError):
             async with asyncio.timeout(self.write_timeout_s):

@@ -7,6 +7,7 @@ import json
 import os
 import socket
 import stat
+import subprocess
 import tempfile
 from collections.abc import Awaitable, Callable, Iterator, Mapping
 from pathlib import Path
@@ -20,7 +21,9 @@ from teleop.control import (
     ControlServer,
     DaemonNotRunningError,
     Handler,
+    RequestError,
     default_socket_path,
+    parse_request,
     send_command,
 )
 from teleop.errors import TeleopError
@@ -135,36 +138,71 @@ def test_socket_is_private_and_removed_on_close(sock_path: Path) -> None:
 def test_garbage_gets_clear_errors_and_never_reaches_the_handler(sock_path: Path) -> None:
     """Bad requests are answered with ok false and a precise message, on one connection."""
     rec = Recorder()
-    payload = b"".join(
-        [
-            b"this is not json\n",
-            b"[1, 2]\n",
-            b'{"command": "halt"}\n',
-            b'{"cmd": 3}\n',
-            b'{"cmd": "selfdestruct"}\n',
-            b"\xff\xfe\n",
-            b"   \n",
-            b'{"cmd": "status"}\n',
-        ]
-    )
+    cases: list[tuple[bytes, str]] = [
+        (b"this is not json", "invalid JSON: Expecting value at column 1"),
+        (b"[1, 2]", 'request must be a JSON object like {"cmd": "status"}, not an array'),
+        (b'"halt"', 'request must be a JSON object like {"cmd": "status"}, not a string'),
+        (
+            b'{"command": "halt"}',
+            'request needs a string "cmd"; one of halt, resume, reset, status',
+        ),
+        (
+            b'{"cmd": 3}',
+            'request needs a string "cmd"; one of halt, resume, reset, status (got a number)',
+        ),
+        (
+            b'{"cmd": ["halt"]}',
+            'request needs a string "cmd"; one of halt, resume, reset, status (got an array)',
+        ),
+        (
+            b'{"cmd": "selfdestruct"}',
+            "unknown command 'selfdestruct'; expected one of halt, resume, reset, status",
+        ),
+        (
+            b'{"cmd": "halt", "force": true}',
+            "unknown field 'force' in request; only \"cmd\" is allowed",
+        ),
+        (b'{"cmd": "status", "cmd": "halt"}', "invalid request: field 'cmd' appears twice"),
+        (b'{"cmd": "halt", "x": NaN}', "invalid JSON: NaN is not JSON"),
+        (b"\xff\xfe", "request is not valid UTF-8 (byte 0xff at offset 0: invalid start byte)"),
+        (b'{"cmd": "halt"}\x00', "request contains a NUL byte at offset 15"),
+        (b"   ", 'empty request; send a JSON object like {"cmd": "status"}'),
+        (b"", 'empty request; send a JSON object like {"cmd": "status"}'),
+        (
+            b"[" * 3000,
+            'request nested more than 32 levels deep; send a JSON object like {"cmd": "status"}',
+        ),
+        (
+            b'{"cmd": "' + b"x" * 200 + b'"}',
+            "unknown command 'xxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxxx...'; expected one of halt, "
+            "resume, reset, status",
+        ),
+    ]
+    payload = b"".join(line + b"\n" for line, _ in cases) + b'{"cmd": "status"}\r\n'
 
     async def body(server: ControlServer) -> list[Any]:
-        return await raw_exchange(sock_path, payload, count=8)
+        return await raw_exchange(sock_path, payload, count=len(cases) + 1)
 
     answers = serve(sock_path, rec, body)
-    messages = [a["message"] for a in answers]
-    assert messages[0].startswith("invalid JSON")
-    assert messages[1] == 'request must be a JSON object like {"cmd": "status"}'
-    assert messages[2].startswith('request needs a string "cmd"')
-    assert messages[3].startswith('request needs a string "cmd"')
-    assert messages[4] == (
-        "unknown command 'selfdestruct'; expected one of halt, resume, reset, status"
-    )
-    assert messages[5] == "request is not valid UTF-8"
-    assert messages[6].startswith("empty request")
-    assert all(a["ok"] is False and a["state"] is None for a in answers[:7])
-    assert answers[7]["ok"] is True
+    for (line, expected), answer in zip(cases, answers, strict=False):
+        assert answer == {"ok": False, "state": None, "message": expected}, line[:60]
+    assert answers[-1]["ok"] is True, "the connection still serves after all of them"
     assert rec.calls == ["status"], "only the valid request reached the handler"
+
+
+def test_brackets_inside_strings_do_not_count_as_nesting() -> None:
+    """Many brackets in a string are not nesting: the command is judged on its own."""
+    answer = parse_error(b'{"cmd": "' + b"[" * 100 + b'"}')
+    assert answer.startswith("unknown command '[[[[")
+    assert parse_error(b'{"a": ' * 33 + b"1" + b"}" * 33).startswith("request nested more than")
+    assert parse_request(b' {"cmd": "halt"} \r\n') == "halt"
+
+
+def parse_error(line: bytes) -> str:
+    """The message `parse_request` refuses ``line`` with."""
+    with pytest.raises(RequestError) as info:
+        parse_request(line)
+    return str(info.value)
 
 
 def test_oversized_line_is_refused_and_server_keeps_serving(sock_path: Path) -> None:
@@ -188,6 +226,29 @@ def test_oversized_line_is_refused_and_server_keeps_serving(sock_path: Path) -> 
     assert ok[0]["ok"] is True
     assert after[0]["state"] == "HALT"
     assert rec.calls == ["status", "halt"]
+
+
+def test_oversized_stream_still_gets_its_answer(sock_path: Path) -> None:
+    """A client still sending a huge line reads the refusal and then EOF, not a reset."""
+    big = b"x" * 600_000 + b"\n"
+
+    def client() -> bytes:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+            sock.settimeout(10.0)
+            sock.connect(os.fspath(sock_path))
+            sock.sendall(big)
+            data = b""
+            while chunk := sock.recv(65536):
+                data += chunk
+            return data
+
+    async def body(server: ControlServer) -> bytes:
+        return await asyncio.to_thread(client)
+
+    data = serve(sock_path, Recorder(), body)
+    assert [json.loads(line) for line in data.splitlines()] == [
+        {"ok": False, "state": None, "message": "request longer than 4096 bytes; closing"}
+    ]
 
 
 def test_silent_and_half_line_clients_time_out(sock_path: Path) -> None:
@@ -302,6 +363,78 @@ def test_too_many_clients_are_told_busy(sock_path: Path) -> None:
 
     answers = serve(sock_path, Recorder(), body, max_clients=1)
     assert answers == [{"ok": False, "state": None, "message": "busy: already 1 clients connected"}]
+
+
+NOBODY = 65534
+SYSTEM_PYTHON = Path("/usr/bin/python3")
+CLIENT = """
+import socket, sys
+sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+sock.settimeout(5.0)
+try:
+    sock.connect(sys.argv[1])
+except PermissionError:
+    print("EACCES")
+    raise SystemExit(0)
+sock.sendall(b'{"cmd": "halt"}\\n')
+print(sock.makefile("rb").readline().decode().strip())
+"""
+
+
+def _as_nobody(path: Path) -> str:
+    """What a client running as uid 65534 gets when it sends halt to ``path``."""
+    result = subprocess.run(
+        [os.fspath(SYSTEM_PYTHON), "-I", "-c", CLIENT, os.fspath(path)],
+        user=NOBODY,
+        capture_output=True,
+        text=True,
+        timeout=20,
+        check=True,
+        cwd="/",
+    )
+    return result.stdout.strip()
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to run a client as another user")
+@pytest.mark.skipif(not SYSTEM_PYTHON.exists(), reason="needs /usr/bin/python3 for that client")
+@pytest.mark.parametrize("loop", ["asyncio", "uvloop"])
+def test_other_users_cannot_command_the_daemon(sock_path: Path, loop: str) -> None:
+    """Another uid is refused by the socket's mode 0600, and by its peer uid if that is loosened.
+
+    Only the daemon's user (and root) may command it; the handler never sees another uid's halt.
+    """
+    rec = Recorder()
+    os.chmod(sock_path.parent, 0o755)  # the client must reach the socket file itself
+
+    async def body(server: ControlServer) -> tuple[str, str, dict[str, Any]]:
+        by_mode = await asyncio.to_thread(_as_nobody, sock_path)
+        os.chmod(sock_path, 0o666)  # an administrator loosened the mode
+        by_peer = await asyncio.to_thread(_as_nobody, sock_path)
+        own = await asyncio.to_thread(send_command, sock_path, "status")
+        return by_mode, by_peer, own
+
+    async def main() -> tuple[str, str, dict[str, Any]]:
+        server = ControlServer(sock_path, rec)
+        await server.start()
+        try:
+            return await body(server)
+        finally:
+            await server.close()
+
+    if loop == "uvloop":
+        uvloop = pytest.importorskip("uvloop")
+        with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+            by_mode, by_peer, own = runner.run(main())
+    else:
+        by_mode, by_peer, own = asyncio.run(main())
+    assert by_mode == "EACCES"
+    assert json.loads(by_peer) == {
+        "ok": False,
+        "state": None,
+        "message": f"permission denied: uid {NOBODY} may not command this daemon",
+    }
+    assert own["ok"] is True
+    assert rec.calls == ["status"], "the other user's halt never reached the handler"
 
 
 def test_no_daemon_raises_daemon_not_running(sock_path: Path) -> None:
