@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 
 from teleop.logs import get_logger
@@ -154,3 +154,37 @@ def thread_priority() -> tuple[str, int]:
     policy = getter(0) & ~getattr(os, "SCHED_RESET_ON_FORK", 0)
     names = {getattr(os, n): n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR") if hasattr(os, n)}
     return (names.get(policy, str(policy)), os.sched_getparam(0).sched_priority)
+
+
+def run_delays_ns(thread_ids: Iterable[int]) -> dict[int, int]:
+    """For each given thread of this process: how long it has been runnable but waiting for a
+    CPU since it started (ns; Linux ``/proc/self/task/<tid>/schedstat``, second field).
+
+    A thread that waits in ``recv`` for data that does not come is not runnable, so its delay
+    does not grow; one that has data but no CPU is, and it does: the difference tells a silent
+    peer from a starved receiver. Threads that are gone (or no schedstat) are left out.
+    """
+    out: dict[int, int] = {}
+    for tid in thread_ids:
+        try:
+            with open(f"/proc/self/task/{tid}/schedstat", "rb") as fh:
+                fields = fh.read().split()
+            out[tid] = int(fields[1])
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def thread_states(thread_ids: Iterable[int]) -> dict[int, str]:
+    """Each given thread's scheduler state now (``R`` runnable: running or waiting for a CPU;
+    ``S`` sleeping, e.g. in ``recv``; ...), from ``/proc/self/task/<tid>/stat``. Threads that
+    are gone are left out."""
+    out: dict[int, str] = {}
+    for tid in thread_ids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat", "rb") as fh:
+                text = fh.read()
+            out[tid] = text[text.rindex(b")") + 2 : text.rindex(b")") + 3].decode()
+        except (OSError, ValueError):
+            continue
+    return out

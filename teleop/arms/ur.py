@@ -66,7 +66,12 @@ from teleop.errors import (
     RemoteControlError,
 )
 from teleop.frames import Pose
-from teleop.realtime import adopt_new_native_threads, normal_priority
+from teleop.realtime import (
+    adopt_new_native_threads,
+    normal_priority,
+    run_delays_ns,
+    thread_states,
+)
 
 log = logging.getLogger("teleop.arms.ur")
 P = ParamSpec("P")
@@ -92,6 +97,8 @@ SERVO_STOP_DECEL = 10.0  # m/s^2, ur_rtde's default for servoStop
 # the 500 Hz control rate only burns CPU: ur_rtde's receive thread costs about 17 % of a core
 # at 500 Hz and 7 % at 125 Hz (BENCHMARKS.md).
 RECEIVE_HZ = 125.0
+# Past this, stale telemetry is a lost link even when this host starved the receive thread.
+STARVED_LIMIT_S = 2.0
 
 
 def _as_pose(pose: Sequence[float], arm: str) -> list[float]:
@@ -220,6 +227,11 @@ class URDriver:
         self._settling = True
         self._last_timestamp = -1.0
         self._last_timestamp_change = 0.0
+        # The receive interface's native threads, and how long each had waited for a CPU when
+        # the controller's timestamp last moved (see _check_silence).
+        self._receiver_tids: set[int] = set()
+        self._delays_at_change: dict[int, int] = {}
+        self._starved_reported = False
 
     # ------------------------------------------------------------------ link
     @_waits_for_reply
@@ -245,7 +257,9 @@ class URDriver:
         # see teleop.realtime.adopt_new_native_threads.
         with adopt_new_native_threads(self.rt_priority):
             if not self._connected:
-                self._connect_receive(rtde_receive)
+                with adopt_new_native_threads(0) as receiver_tids:
+                    self._connect_receive(rtde_receive)
+                self._receiver_tids = receiver_tids or self._receiver_tids  # kept on reuse
                 self._connected = True
                 self._reset_staleness()
             if control:
@@ -598,6 +612,49 @@ class URDriver:
     def _reset_staleness(self) -> None:
         self._last_timestamp = -1.0
         self._last_timestamp_change = time.monotonic()
+        self._delays_at_change = run_delays_ns(self._receiver_tids)
+        self._starved_reported = False
+
+    def _check_silence(self, timestamp: float, now: float) -> None:
+        """The controller's timestamp has not moved for longer than ``stale_after_s``: decide
+        who went quiet, from the receive interface's own threads. Waiting for data from a
+        silent controller, the receive thread sleeps in ``recv`` (state ``S``); starved by
+        this host, it has data and is runnable but gets no CPU (state ``R``, and its
+        ``run_delays_ns`` grows). Raise ArmConnectionError, naming the side and the
+        evidence, when the receiver is waiting for data and the silence not spent waiting
+        for a CPU exceeds ``stale_after_s``, or at once past ``STARVED_LIMIT_S``. A starved
+        receiver is reported once (warning), not taken for a lost link: if the daemon is
+        truly stuck the robot-side watchdog stops the program."""
+        silent_s = now - self._last_timestamp_change
+        before = self._delays_at_change
+        after = run_delays_ns(self._receiver_tids)
+        waited_s = max(
+            ((after[t] - before[t]) / 1e9 for t in after.keys() & before.keys()), default=0.0
+        )
+        states = thread_states(self._receiver_tids)
+        runnable = any(state == "R" for state in states.values())
+        evidence = (
+            f"controller timestamp {timestamp:.3f} s unchanged for {silent_s * 1000:.0f} ms; "
+            f"the receive thread is {'runnable' if runnable else 'waiting for data'} and "
+            f"waited {waited_s * 1000:.0f} ms for a CPU"
+        )
+        if silent_s > STARVED_LIMIT_S:
+            raise ArmConnectionError(
+                self.name, f"telemetry from {self.host} is stale for too long: {evidence}"
+            )
+        if not runnable and silent_s - waited_s > self.stale_after_s:
+            raise ArmConnectionError(
+                self.name,
+                f"telemetry from {self.host} is stale (the controller went quiet): {evidence}",
+            )
+        if not self._starved_reported:
+            self._starved_reported = True
+            log.warning(
+                "arm %s: telemetry late because this host starves the receive thread, not a "
+                "lost link (%s)",
+                self.name,
+                evidence,
+            )
 
     def read_telemetry(self) -> Telemetry:
         """Read the newest state. Raises ArmConnectionError when the link is down or stale."""
@@ -619,12 +676,10 @@ class URDriver:
         if timestamp != self._last_timestamp:
             self._last_timestamp = timestamp
             self._last_timestamp_change = now
+            self._delays_at_change = run_delays_ns(self._receiver_tids)
+            self._starved_reported = False
         elif now - self._last_timestamp_change > self.stale_after_s:
-            raise ArmConnectionError(
-                self.name,
-                f"telemetry from {self.host} is stale: controller timestamp {timestamp:.3f} s "
-                f"unchanged for {(now - self._last_timestamp_change) * 1000:.0f} ms",
-            )
+            self._check_silence(timestamp, now)
         if len(pose) != 6 or len(joints) != 6:
             raise ArmConnectionError(self.name, f"telemetry from {self.host} has no pose yet")
         return Telemetry(

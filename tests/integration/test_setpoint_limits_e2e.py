@@ -110,6 +110,7 @@ def test_every_setpoint_within_speed_and_accel_limits_through_a_dropout(tmp_path
     occlusion timeout)."""
     report: dict[str, Any] = {}
     end_ns: list[int] = []
+    frames_sent: list[int] = []
 
     async def body() -> None:
         async with DropoutSimulator() as sim:
@@ -121,6 +122,7 @@ def test_every_setpoint_within_speed_and_accel_limits_through_a_dropout(tmp_path
                 await wait_until(lambda: len(sim.dropout_ns) >= DROPOUT_FRAMES, 10.0, "dropout")
                 await asyncio.sleep(1.0)  # the return from the dropout and more sweep
                 end_ns.append(time.monotonic_ns())  # what follows is the shutdown
+                frames_sent.append(sim.frames_sent)
 
     with ur_sims(tmp_path, HOSTS) as sims:
         asyncio.run(asyncio.wait_for(body(), 40))
@@ -146,7 +148,9 @@ def test_every_setpoint_within_speed_and_accel_limits_through_a_dropout(tmp_path
             assert steps.max() <= V_MAX * DT + STEP_TOL_M, report
             assert accel.max() <= A_MAX * DT * DT + ACCEL_TOL_M, report
         report[f"{arm}_setpoints"] = total
-        assert total > 1000, report  # streamed at the servo rate, not per frame
+        # Streamed at the servo rate, not once per frame (4.2 slots per 120 Hz frame; a busy
+        # machine costs the writer slots, never the other way round).
+        assert total > 2 * frames_sent[0], report
     # The sweep really drove the limiter: the left arm reached the speed limit at least once.
     assert max(report["left_max_step_mm"], report["right_max_step_mm"]) > 0.4, report
     print("setpoint limits:", report)
