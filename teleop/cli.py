@@ -9,29 +9,41 @@
     teleop replay SESSION.mcap|REC.jsonl[.gz]
     teleop halt|resume|reset|status       operator commands to the running daemon
 
-Exit codes: 0 success, 1 runtime failure, 2 bad usage or bad configuration.
+Exit codes, for every command:
+    0    success
+    1    runtime failure: the daemon faulted, refused the command or is not running, a peer
+         is unreachable, a recording cannot be decoded, an output cannot be written
+    2    usage or configuration error: unknown option, a value out of range, an input or
+         settings file that is missing or unreadable, invalid settings
+    130  interrupted (Ctrl-C)
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from collections.abc import Callable, Sequence
-from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
+from teleop import __version__
 from teleop.errors import ConfigError, TeleopError
-from teleop.settings import Settings, load_settings, settings_to_toml
+
+if TYPE_CHECKING:  # the operator commands and --help must not import pydantic or numpy
+    from teleop.settings import Settings
 
 DEFAULT_CONFIG = "settings.toml"
+MAX_SETTINGS_BYTES = 1 << 20  # a settings file is a few kB; refuse anything absurd
+MAX_DURATION_S = 86_400.0
+MAX_TIMEOUT_S = 3_600.0
+SIMULATORS = {
+    "tracking": "the Leap Motion tracking-service simulator (WebSocket protocol v6)",
+    "ur": "a UR3e controller simulator for ur_rtde, on one loopback address",
+}
 
 
-def _load(path: str | None) -> Settings:
-    """The settings file given, else ./settings.toml when present, else the defaults."""
-    if path is None and Path(DEFAULT_CONFIG).is_file():
-        path = DEFAULT_CONFIG
-    return load_settings(path)
+class UsageError(TeleopError):
+    """A bad command line: the value, the argument and what is allowed (exit 2)."""
 
 
 def _fail(message: str, code: int) -> int:
@@ -39,23 +51,181 @@ def _fail(message: str, code: int) -> int:
     return code
 
 
+# ------------------------------------------------------------------------- argument types
+
+
+def _number_in(low: float, high: float, unit: str) -> Callable[[str], float]:
+    """An argparse type: a number in ``(low, high]`` (NaN and infinities refused)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {unit}, got {text!r}") from None
+        if not low < value <= high:
+            raise argparse.ArgumentTypeError(
+                f"expected {unit} in ({low:g}, {high:g}], got {text!r}"
+            )
+        return value
+
+    return parse
+
+
+def _points(text: str) -> int:
+    from teleop.calibrate_flow import MAX_POINTS
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if not 2 <= value <= MAX_POINTS:
+        raise argparse.ArgumentTypeError(
+            f"expected a number of points in [2, {MAX_POINTS}], got {text!r}"
+        )
+    return value
+
+
+def _socket_path(text: str) -> str:
+    from teleop.control import MAX_SOCKET_PATH_BYTES
+
+    if not text:
+        raise argparse.ArgumentTypeError("expected a socket path, got ''")
+    if len(os.fsencode(text)) > MAX_SOCKET_PATH_BYTES:
+        raise argparse.ArgumentTypeError(
+            f"expected a path of at most {MAX_SOCKET_PATH_BYTES} bytes (a Unix socket "
+            f"address), got {len(os.fsencode(text))} bytes"
+        )
+    return text
+
+
+# ---------------------------------------------------------------------------- input files
+
+
+def _check_input(path: str, what: str) -> None:
+    """Raise UsageError unless ``path`` exists, is not a directory and can be read."""
+    import stat
+
+    try:
+        info = os.stat(path)
+    except FileNotFoundError:
+        raise UsageError(f"{what} {path} does not exist") from None
+    except OSError as exc:
+        raise UsageError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(info.st_mode):
+        raise UsageError(f"{what} {path} is a directory, not a file")
+    if stat.S_ISREG(info.st_mode):
+        try:
+            with open(path, "rb"):
+                pass
+        except OSError as exc:
+            raise UsageError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+
+
+def _settings_text(path: str) -> str:
+    """The text of a settings file; ConfigError (exit 2) for anything but UTF-8 text."""
+    try:
+        with open(path, "rb") as file:
+            data = file.read(MAX_SETTINGS_BYTES + 1)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: settings file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a settings file") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read settings file: {exc.strerror or exc}") from None
+    if len(data) > MAX_SETTINGS_BYTES:
+        raise ConfigError(f"{path}: not a settings file: larger than {MAX_SETTINGS_BYTES} bytes")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: not a settings file: not UTF-8 text (byte 0x{data[exc.start]:02x} at "
+            f"offset {exc.start}); settings are TOML text"
+        ) from None
+
+
+def _settings_data(path: str) -> dict[str, Any]:
+    import tomllib
+
+    text = _settings_text(path)
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: not valid TOML: arrays or tables nested too deeply") from None
+
+
+def read_settings(path: str) -> Settings:
+    """Read and validate a settings file; every problem is a ConfigError of one clear line
+    (invalid values: one line per key)."""
+    from teleop.settings import settings_from_dict
+
+    data = _settings_data(path)
+    try:
+        return settings_from_dict(data, source=path)
+    except RecursionError:
+        raise ConfigError(f"{path}: invalid settings: values nested too deeply") from None
+
+
+def _config_path(path: str | None) -> str | None:
+    """The settings file given, else ./settings.toml when present, else None (built-ins)."""
+    if path is None and os.path.isfile(DEFAULT_CONFIG):
+        return DEFAULT_CONFIG
+    return path
+
+
+def _load(path: str | None) -> Settings:
+    """The settings file given, else ./settings.toml when present, else the defaults."""
+    chosen = _config_path(path)
+    if chosen is None:
+        from teleop.settings import Settings
+
+        return Settings()
+    return read_settings(chosen)
+
+
+def _control_socket(config: str | None) -> str:
+    """``[control] socket`` of the settings file ("" when unset), without validating the rest:
+    an operator command (halt above all) must work even when another key is invalid."""
+    chosen = _config_path(config)
+    if chosen is None:
+        return ""
+    data = _settings_data(chosen)
+    control = data.get("control", {})
+    if not isinstance(control, dict):
+        raise ConfigError(f"{chosen}: invalid settings:\n  control = {control!r}: not a table")
+    socket = control.get("socket", "")
+    if not isinstance(socket, str):
+        raise ConfigError(
+            f"{chosen}: invalid settings:\n  control.socket = {socket!r}: not a string"
+        )
+    return socket
+
+
+# ------------------------------------------------------------------------------- commands
+
+
 def cmd_check_config(args: argparse.Namespace) -> int:
-    settings = load_settings(args.file)
+    from teleop.settings import settings_to_toml
+
+    settings = read_settings(args.file)
     print(f"# {args.file}: valid; effective settings follow")
     print(settings_to_toml(settings))
     return 0
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    settings = _load(args.config)
     from teleop.logs import configure_logging
     from teleop.service import run_service
 
-    settings = _load(args.config)
     configure_logging(settings.logging.level, settings.logging.format)
     return run_service(settings)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    if args.config is not None:
+        read_settings(args.config)  # fail before the simulators start
     from teleop.demo import run_demo
 
     return run_demo(
@@ -64,32 +234,63 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_operator(args: argparse.Namespace) -> int:
-    from teleop.control import default_socket_path, send_command
+    import json
 
-    settings = _load(args.config)
-    path = args.socket or settings.control.socket or default_socket_path()
+    from teleop.control import MAX_SOCKET_PATH_BYTES, default_socket_path, send_command
+
+    path = args.socket
+    if path is None:
+        configured = _control_socket(args.config)
+        if len(os.fsencode(configured)) > MAX_SOCKET_PATH_BYTES:
+            raise ConfigError(
+                f"control.socket = {configured[:40]!r}...: longer than {MAX_SOCKET_PATH_BYTES} "
+                "bytes, the limit of a Unix socket address"
+            )
+        path = configured or default_socket_path()
     reply = send_command(path, args.command)
     print(json.dumps(reply, indent=2))
     return 0 if reply.get("ok") else 1
 
 
-def cmd_sim(args: argparse.Namespace, rest: list[str]) -> int:
-    if args.kind == "tracking":
+def cmd_sim(kind: str, rest: list[str]) -> int:
+    """Delegate to the simulator's own CLI; its help shows the defaults too."""
+    if kind == "tracking":
+        from teleop.sim.tracking import _parser as tracking_parser
         from teleop.sim.tracking import main as tracking_main
 
-        return tracking_main(rest)
-    from teleop.sim.ur.cli import main as ur_main
+        parser = tracking_parser()
+        run: Callable[[list[str]], int] = tracking_main
+    else:
+        from teleop.sim.ur.cli import build_parser as ur_parser
+        from teleop.sim.ur.cli import main as ur_main
 
-    return ur_main(rest)
+        parser = ur_parser()
+        run = ur_main
+    code = _parse_or_exit_code(
+        _show_defaults(parser), rest
+    )  # --help and usage errors, as the simulator would
+    if isinstance(code, int):
+        return code
+    return run(rest)
 
 
 def cmd_analyze(rest: list[str]) -> int:
+    from teleop.toolkit.cli import build_parser as analyze_parser
     from teleop.toolkit.cli import main as analyze_main
 
+    parser = _show_defaults(analyze_parser())
+    args = _parse_or_exit_code(parser, rest)
+    if isinstance(args, int):
+        return args
+    _check_input(str(args.session), "recording")
+    if args.gain is not None and not 0 < args.gain < float("inf"):
+        raise UsageError(f"argument --gain: expected a finite gain > 0, got {args.gain!r}")
     return analyze_main(rest)
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
+    if args.config is not None:
+        read_settings(args.config)
     from teleop.calibrate_flow import run_calibrate
 
     return run_calibrate(
@@ -104,6 +305,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    _check_input(args.source, "recording")
+    if args.out is not None and os.path.exists(args.out):
+        if os.path.samefile(args.out, args.source):
+            raise UsageError(f"argument --out: {args.out} is the source itself; choose another")
+    if args.config is not None:
+        read_settings(args.config)
     from teleop.replay import run_replay
 
     return run_replay(
@@ -114,62 +323,169 @@ def cmd_replay(args: argparse.Namespace) -> int:
     )
 
 
+# --------------------------------------------------------------------------------- parser
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default; a description with line breaks is kept as
+    written (the top-level one), others are wrapped.
+
+    Help that already says ``default`` is kept; otherwise ``(default: X)`` is appended, with
+    ``none`` for an unset value and ``off``/``on`` for flags.
+    """
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        if "\n" in text.strip():
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+        return super()._fill_text(text, width, indent)
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if not action.option_strings or action.default is argparse.SUPPRESS:
+            return text
+        if "default" in text:
+            return text
+        if action.default is None:
+            shown = "none"
+        elif isinstance(action.default, bool):
+            shown = "on" if action.default else "off"
+        else:
+            shown = "%(default)s"
+        return f"{text} (default: {shown})".lstrip()
+
+
+def _show_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``parser`` (a simulator's or the toolkit's) with `HelpFormatter`, and every option
+    listed in its help, with its default, even one without a help text."""
+    parser.formatter_class = HelpFormatter
+    for action in parser._actions:
+        if action.option_strings and not action.help and action.help is not argparse.SUPPRESS:
+            action.help = "(default: %(default)s)"
+    return parser
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="teleop", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="teleop", description=__doc__, formatter_class=HelpFormatter
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    p = sub.add_parser("run", help="run the daemon")
-    p.add_argument("--config", help="settings file (default ./settings.toml or built-ins)")
+    def command(name: str, help: str, **kwargs: Any) -> argparse.ArgumentParser:
+        return sub.add_parser(
+            name, help=help, description=help, formatter_class=HelpFormatter, **kwargs
+        )
 
-    p = sub.add_parser("demo", help="run the simulated demo and print its report")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds of teleoperation")
-    p.add_argument("--config", help="settings file (default: the built-in simulation setup)")
-    p.add_argument("--keep", help="directory to keep the session recording in")
+    config_help = "settings file (default: ./settings.toml when present, else the built-ins)"
+
+    p = command("run", "run the daemon")
+    p.add_argument("--config", metavar="FILE", help=config_help)
+
+    p = command("demo", "run the simulated demo and print its report")
+    p.add_argument(
+        "--duration",
+        type=_number_in(0, MAX_DURATION_S, "seconds"),
+        default=20.0,
+        metavar="S",
+        help="seconds of teleoperation",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="settings file (default: the built-in simulation setup)",
+    )
+    p.add_argument(
+        "--keep",
+        metavar="DIR",
+        help="keep the session recording and logs in DIR (default: a temporary directory)",
+    )
     p.add_argument("--verbose", action="store_true", help="show the daemon's log lines")
 
-    p = sub.add_parser("check-config", help="validate a settings file")
-    p.add_argument("file")
+    p = command("check-config", "validate a settings file and print the effective settings")
+    p.add_argument("file", metavar="FILE", help="the settings file (TOML)")
 
-    p = sub.add_parser("sim", help="run a simulator", add_help=False)
-    p.add_argument("kind", choices=["tracking", "ur"])
+    p = command("sim", "run a simulator")
+    sims = p.add_subparsers(dest="kind", required=True, metavar="SIMULATOR")
+    for name, text in SIMULATORS.items():
+        sims.add_parser(name, help=f"{text}; see `teleop sim {name} --help`", add_help=False)
 
-    sub.add_parser("analyze", help="analyse a recorded session", add_help=False)
+    command("analyze", "analyse a recorded session (see `teleop analyze --help`)", add_help=False)
 
-    p = sub.add_parser("calibrate", help="calibrate the hand-to-robot mapping")
-    p.add_argument("--arm", choices=["left", "right", "both"], default="both")
-    p.add_argument("--points", type=int, default=3, help="points per arm (>= 2)")
-    p.add_argument("--trigger", choices=["still", "pinch"], default="still")
-    p.add_argument("--config")
-    p.add_argument("--out", help="directory for the calibration files")
+    p = command("calibrate", "calibrate the hand-to-robot mapping")
+    p.add_argument(
+        "--arm", choices=["left", "right", "both"], default="both", help="the arm(s) to calibrate"
+    )
+    p.add_argument("--points", type=_points, default=3, metavar="N", help="points per arm")
+    p.add_argument(
+        "--trigger",
+        choices=["still", "pinch"],
+        default="still",
+        help="what captures a point: the palm held still, or a double pinch",
+    )
+    p.add_argument("--config", metavar="FILE", help=config_help)
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="directory for the calibration files (default: mapping.calibration_dir)",
+    )
     moving = p.add_mutually_exclusive_group()
     moving.add_argument(
         "--move",
         dest="move",
         action="store_true",
         default=None,
-        help="move the arm to each calibration point (default on loopback hosts)",
+        help="move the arm to each calibration point (default: on for loopback hosts)",
     )
     moving.add_argument(
         "--manual",
         dest="move",
         action="store_false",
-        help="never move the arm: the operator jogs it to each point",
+        help="never move the arm: the operator jogs it to each point (default: on for other hosts)",
     )
-    p.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for each capture")
+    p.add_argument(
+        "--timeout",
+        type=_number_in(0, MAX_TIMEOUT_S, "seconds"),
+        default=30.0,
+        metavar="S",
+        help="seconds to wait for each capture",
+    )
 
-    p = sub.add_parser("replay", help="feed a recording through the pipeline offline")
-    p.add_argument("source")
-    p.add_argument("--config")
-    p.add_argument("--realtime", action="store_true", help="keep the recorded timing")
-    p.add_argument("--out", help="write the replayed session to this MCAP file")
+    p = command("replay", "feed a recording through the pipeline offline")
+    p.add_argument(
+        "source", metavar="RECORDING", help="a session .mcap, or a tracking recording .jsonl[.gz]"
+    )
+    p.add_argument("--config", metavar="FILE", help=config_help)
+    p.add_argument(
+        "--realtime", action="store_true", help="keep the recorded timing (else: at full speed)"
+    )
+    p.add_argument("--out", metavar="FILE", help="write the replayed session to this MCAP file")
 
     for name in ("halt", "resume", "reset", "status"):
-        p = sub.add_parser(name, help=f"send '{name}' to the running daemon")
-        p.add_argument("--config")
-        p.add_argument("--socket", help="control socket path")
+        p = command(name, f"send '{name}' to the running daemon")
+        p.add_argument(
+            "--config",
+            metavar="FILE",
+            help="settings file to read [control] socket from (default: ./settings.toml "
+            "when present)",
+        )
+        p.add_argument(
+            "--socket",
+            type=_socket_path,
+            metavar="PATH",
+            help="control socket path (default: [control] socket of the settings, else "
+            "$XDG_RUNTIME_DIR/teleop.sock, else /tmp/teleop-<uid>.sock)",
+        )
     return parser
+
+
+def _parse_or_exit_code(
+    parser: argparse.ArgumentParser, argv: Sequence[str]
+) -> argparse.Namespace | int:
+    """Parsed arguments, or the exit code of --help / --version (0) or a usage error (2)."""
+    try:
+        return parser.parse_args(argv)
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 2
 
 
 # Commands after which the process ends at once (see `console_main`).
@@ -193,16 +509,19 @@ def console_main() -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one `teleop` command line; returns the exit code (see the module docstring)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    # `sim` and `analyze` pass the rest of the line to their own parsers.
+    # `sim KIND` and `analyze` pass the rest of the line to their own parsers.
     if argv and argv[0] == "analyze":
         return _guard(lambda: cmd_analyze(argv[1:]))
-    if argv and argv[0] == "sim" and len(argv) > 1 and argv[1] in ("tracking", "ur"):
-        args = argparse.Namespace(kind=argv[1])
-        return _guard(lambda: cmd_sim(args, argv[2:]))
-    args = parser.parse_args(argv)
-    handlers = {
+    if argv and argv[0] == "sim" and len(argv) > 1 and argv[1] in SIMULATORS:
+        kind = argv[1]
+        return _guard(lambda: cmd_sim(kind, argv[2:]))
+    parsed = _parse_or_exit_code(build_parser(), argv)
+    if isinstance(parsed, int):
+        return parsed
+    args = parsed
+    handlers: dict[str, Callable[[argparse.Namespace], int]] = {
         "run": cmd_run,
         "demo": cmd_demo,
         "check-config": cmd_check_config,
@@ -212,16 +531,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         "resume": cmd_operator,
         "reset": cmd_operator,
         "status": cmd_operator,
+        "sim": lambda parsed: cmd_sim(parsed.kind, []),
     }
-    if args.command == "sim":
-        parser.parse_args(["sim", "--help"])
     return _guard(lambda: handlers[args.command](args))
 
 
 def _guard(call: Callable[[], int]) -> int:
+    """Run a command; its errors become one line on stderr and the exit code of the rule."""
     try:
         result = call()
-    except ConfigError as exc:
+    except (ConfigError, UsageError) as exc:
         return _fail(str(exc), 2)
     except TeleopError as exc:
         return _fail(str(exc), 1)
@@ -230,4 +549,6 @@ def _guard(call: Callable[[], int]) -> int:
     except BrokenPipeError:  # e.g. `teleop check-config FILE | head`
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as exc:  # the environment, not a bug: one line, not a traceback
+        return _fail(f"{exc.strerror or exc}: {exc.filename}" if exc.filename else str(exc), 1)
     return result

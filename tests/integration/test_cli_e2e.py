@@ -7,10 +7,13 @@ the real ur_rtde library.
 
 from __future__ import annotations
 
+import asyncio
 import datetime as dt
 import json
+import shutil
 import signal
 import subprocess
+import tempfile
 import threading
 import time
 import tomllib
@@ -30,12 +33,13 @@ from e2e_helpers import (
     write_settings,
 )
 
+from teleop.control import ControlServer
 from teleop.frames import ARM_NAMES
 
 pytestmark = pytest.mark.integration
 
 # name, file content (None: the file does not exist), what stderr must contain
-BAD_SETTINGS: list[tuple[str, str | None, list[str]]] = [
+BAD_SETTINGS: list[tuple[str, str | bytes | None, list[str]]] = [
     (
         "value out of range",
         "[mapping]\ngain = 50.0\n",
@@ -71,6 +75,11 @@ BAD_SETTINGS: list[tuple[str, str | None, list[str]]] = [
         None,
         ["settings file not found"],
     ),
+    (
+        "binary file",
+        b"\x89PNG\r\n\x1a\n\x00\xff",
+        ["not a settings file: not UTF-8 text (byte 0x89 at offset 0)"],
+    ),
 ]
 
 
@@ -81,14 +90,16 @@ BAD_SETTINGS: list[tuple[str, str | None, list[str]]] = [
 )
 @pytest.mark.parametrize("command", ["check-config", "run"])
 def test_bad_settings_exit_2_naming_the_problem(
-    tmp_path: Path, command: str, content: str | None, expected: list[str]
+    tmp_path: Path, command: str, content: str | bytes | None, expected: list[str]
 ) -> None:
     """`check-config bad.toml` and `run --config bad.toml` exit 2; stderr names key, value, rule.
 
     `run` must fail before it starts anything: no control socket, no session directory.
     """
     bad = tmp_path / "bad.toml"
-    if content is not None:
+    if isinstance(content, bytes):
+        bad.write_bytes(content)
+    elif content is not None:
         bad.write_text(content, encoding="utf-8")
     args = (
         ["check-config", str(bad)] if command == "check-config" else ["run", "--config", str(bad)]
@@ -117,6 +128,78 @@ def test_check_config_accepts_a_valid_file_and_prints_it(tmp_path: Path) -> None
     assert printed["mapping"]["gain"] == 2.0
     assert printed["arms"]["left"]["host"] == "127.0.0.73"
     assert build_settings(printed) == settings
+
+
+def test_partial_arm_table_is_valid(tmp_path: Path) -> None:
+    """`[arms.left]` with only `servo_rate_hz` passes check-config: every key is optional."""
+    path = tmp_path / "partial.toml"
+    path.write_text("[arms.left]\nservo_rate_hz = 400\n", encoding="utf-8")
+    result = run_teleop("check-config", str(path), cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    printed = tomllib.loads(result.stdout)
+    assert printed["arms"]["left"]["servo_rate_hz"] == 400.0
+    assert printed["arms"]["left"]["host"] == "127.0.0.1"
+    assert printed["arms"]["right"]["host"] == "127.0.0.2"
+
+
+# name, command line ({tmp}: a scratch directory), exit code, what stderr must contain
+EXIT_CODES: list[tuple[str, list[str], int, str]] = [
+    ("version", ["--version"], 0, ""),
+    ("sim help", ["sim", "--help"], 0, ""),
+    ("negative duration", ["demo", "--duration", "-5"], 2, "argument --duration"),
+    ("analyze missing", ["analyze", "{tmp}/missing.mcap"], 2, "does not exist"),
+    ("replay missing", ["replay", "{tmp}/missing.mcap"], 2, "does not exist"),
+    ("check-config missing", ["check-config", "{tmp}/missing.toml"], 2, "not found"),
+    ("analyze corrupt", ["analyze", "{tmp}/corrupt.mcap"], 1, "teleop analyze: error:"),
+    ("no daemon", ["status", "--socket", "{tmp}/none.sock"], 1, "no teleop daemon"),
+]
+
+
+@pytest.mark.parametrize(
+    ("argv", "code", "fragment"),
+    [(a, c, f) for _n, a, c, f in EXIT_CODES],
+    ids=[n for n, _a, _c, _f in EXIT_CODES],
+)
+def test_exit_codes_follow_one_rule(
+    tmp_path: Path, argv: list[str], code: int, fragment: str
+) -> None:
+    """0 ok, 1 runtime failure, 2 usage or configuration error, for every command."""
+    (tmp_path / "corrupt.mcap").write_bytes(b"not an MCAP recording\n")
+    result = run_teleop(*(a.format(tmp=tmp_path) for a in argv), cwd=tmp_path, timeout_s=30.0)
+    assert result.returncode == code, (result.returncode, result.stdout, result.stderr)
+    assert fragment in result.stderr
+    assert "Traceback" not in result.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["corrupt.mcap"], "nothing was created"
+
+
+def test_operator_commands_exit_0_when_accepted_and_1_when_refused(tmp_path: Path) -> None:
+    """`teleop halt` exits 0 on an accepted command and 1 on a refusal; the reply is printed."""
+    sock = Path(tempfile.mkdtemp(prefix="tcli-", dir="/tmp")) / "teleop.sock"
+    answers = {"halt": True, "resume": False}
+    seen: list[str] = []
+
+    def handler(cmd: str) -> dict[str, Any]:
+        seen.append(cmd)
+        ok = answers.get(cmd, True)
+        return {"ok": ok, "state": "HALT", "message": "done" if ok else "refused: reset first"}
+
+    async def main() -> list[subprocess.CompletedProcess[str]]:
+        async with ControlServer(sock, handler):
+            return [
+                await asyncio.to_thread(
+                    run_teleop, cmd, "--socket", str(sock), cwd=tmp_path, timeout_s=30.0
+                )
+                for cmd in ("halt", "resume")
+            ]
+
+    try:
+        halt, resume = asyncio.run(main())
+    finally:
+        shutil.rmtree(sock.parent, ignore_errors=True)
+    assert (halt.returncode, resume.returncode) == (0, 1), (halt.stderr, resume.stderr)
+    assert json.loads(halt.stdout)["message"] == "done"
+    assert json.loads(resume.stdout)["message"] == "refused: reset first"
+    assert seen == ["halt", "resume"]
 
 
 # ------------------------------------------------------------------------ SIGTERM in the demo
