@@ -312,13 +312,14 @@ def test_out_may_not_overwrite_the_source(tmp_path: Path) -> None:
 def test_cli_exit_codes_and_summary(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """`teleop replay` prints the summary (0), one error line for a bad file (1), bad config (2)."""
+    """`teleop replay` prints the summary (0), one error line for a missing file (2, a usage
+    error), bad config (2)."""
     monkeypatch.chdir(tmp_path)  # no ./settings.toml here: the built-in defaults
     src = write_session(tmp_path / "s.mcap", synthetic_frames(50))
     assert cli_main(["replay", str(src)]) == 0
     out = capsys.readouterr().out
     assert "50 read, 50 processed, 0 invalid" in out and "built-in defaults" in out
-    assert cli_main(["replay", str(tmp_path / "missing.jsonl")]) == 1
+    assert cli_main(["replay", str(tmp_path / "missing.jsonl")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "does not exist" in err[0]
     bad = tmp_path / "bad.toml"
