@@ -220,7 +220,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from teleop.service import run_service
 
     configure_logging(settings.logging.level, settings.logging.format)
-    return run_service(settings)
+    return run_service(settings, start_halted=args.start_halted)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -380,6 +380,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("run", "run the daemon")
     p.add_argument("--config", metavar="FILE", help=config_help)
+    p.add_argument(
+        "--start-halted",
+        action="store_true",
+        help="come up latched in HALT: nothing moves until an operator `teleop resume` "
+        "(for a supervisor that restarts the daemon after a fault)",
+    )
 
     p = command("demo", "run the simulated demo and print its report")
     p.add_argument(

@@ -176,6 +176,7 @@ class Service:
         session_path: Path | None = None,
         control_path: str | None = None,
         install_signal_handlers: bool = True,
+        start_halted: bool = False,
     ) -> None:
         self.settings = settings
         self.calibrations = load_calibrations(settings)
@@ -226,6 +227,7 @@ class Service:
         self.started = asyncio.Event()
         self.exit_code: int | None = None
         self._writer_fault: str | None = None
+        self._start_halted = start_halted
 
     # -- public ----------------------------------------------------------------------------
 
@@ -273,6 +275,11 @@ class Service:
         control: ControlServer | None = None
         try:
             self._start_recorder()
+            if self._start_halted:
+                # Latched before any arm can run: an operator resume is needed first.
+                result = self.engine.on_operator("halt", self._now())
+                self._apply(list(result.transitions))
+                log.warning("started halted: nothing moves until an operator resume")
             self._start_writers(loop)
             self._start_grippers()
             control = ControlServer(self.control_path, self._on_control)
