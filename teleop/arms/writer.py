@@ -215,16 +215,25 @@ class ArmWriter:
         return self._future
 
     async def stop(self, timeout_s: float = 2.0) -> None:
-        """Stop streaming, stop the arm, disconnect. Idempotent; waits for the thread."""
+        """Stop streaming, stop the arm, disconnect. Idempotent; waits for the thread for as
+        long as it takes (a call stuck in the driver is waited for, never abandoned), saying so
+        every ``timeout_s``; a second SIGINT is the way out (the service then exits at once)."""
         self._stopping.set()
         self._wake.set()
         if self._future is not None:
-            try:
-                await asyncio.wait_for(asyncio.shield(self._future), timeout_s)
-            except TimeoutError:
-                self._log.error("arm writer did not stop in time", timeout_s=timeout_s)
-            except Exception as exc:  # the thread's own failure is already logged
-                self._log.debug("arm writer ended with error", error=str(exc))
+            waited_s = 0.0
+            while True:
+                try:
+                    await asyncio.wait_for(asyncio.shield(self._future), timeout_s)
+                    break
+                except TimeoutError:
+                    waited_s += timeout_s
+                    self._log.warning(
+                        "still waiting for the arm writer to stop", waited_s=round(waited_s, 1)
+                    )
+                except Exception as exc:  # the thread's own failure is already logged
+                    self._log.debug("arm writer ended with error", error=str(exc))
+                    break
         self.deliver()  # the last set-points and telemetry, so the recording has them all
         self._executor.shutdown(wait=False)
 

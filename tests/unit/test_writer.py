@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 
 from teleop.arms.base import SetpointSent, Target, Telemetry
@@ -349,3 +350,40 @@ def test_link_loss_is_reported_at_once_and_after_queued_telemetry() -> None:
     up_again = reports.index(("link", True), down)
     between = [kind for kind, _ in reports[down + 1 : up_again]]
     assert "telemetry" not in between, "telemetry delivered between a link loss and re-link"
+
+
+def test_stop_waits_for_a_stuck_driver_call_instead_of_abandoning_the_thread() -> None:
+    """A driver call that hangs at shutdown (here: disconnect blocks until released) is waited
+    for, however long, with the writer saying so; the thread is never left running."""
+    release = threading.Event()
+
+    class StuckArm(RecordingArm):
+        def disconnect(self) -> None:
+            release.wait(10.0)
+            super().disconnect()
+
+    arm = StuckArm()
+
+    async def scenario() -> tuple[bool, bool]:
+        loop = asyncio.get_running_loop()
+        writer = ArmWriter(
+            "left",
+            arm,
+            rate_hz=500.0,
+            loop=loop,
+            on_setpoint=lambda _s: None,
+            on_telemetry=lambda _a, _t: None,
+            on_link=lambda *_a: None,
+        )
+        future = writer.start()
+        await _wait(lambda: writer.connected)
+        stopping = asyncio.create_task(writer.stop(timeout_s=0.05))
+        await asyncio.sleep(0.3)  # several timeouts' worth: stop must still be waiting
+        still_waiting = not stopping.done()
+        release.set()
+        await asyncio.wait_for(stopping, 5.0)
+        return still_waiting, future.done()
+
+    still_waiting, thread_done = asyncio.run(scenario())
+    assert still_waiting, "stop() returned while the driver call was still stuck"
+    assert thread_done
