@@ -19,14 +19,18 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from teleop.arms.base import Telemetry
-from teleop.frames import ARM_NAMES, ArmName, Frame, Pose
+from teleop.frames import ARM_NAMES, ArmName, Frame, Hand, Pose
 from teleop.gestures import GestureClassifier, GestureEvent
 from teleop.grip import GripDetector
 from teleop.mapping import ArmMapping, MappedTarget
-from teleop.tracking import HandAssigner
-from teleop.watchdog import ArmAction, CommandResult, Transition, Watchdog
+from teleop.tracking import AssignedHand, HandAssigner
+from teleop.watchdog import ArmAction, CommandResult, Transition, Watchdog, hand_valid
 
 Reachable = Callable[[Pose], bool]
+
+
+def _hand_of(slot: AssignedHand | None) -> Hand | None:
+    return None if slot is None else slot.hand
 
 
 @dataclass
@@ -77,13 +81,20 @@ class Engine:
         set-point does not wait for the second arm's mapping (inter-arm skew, latency).
         """
         out = EngineOutput()
-        gesture = self.gestures.update(frame, now)
+        # The assignment comes first: the watchdog must judge the hand that drives each arm
+        # (after the assigner's swap hysteresis), not the hand of the arm's raw type.
+        assigned = self.assigner.assign(frame, now)
+        gate = self.watchdog.params.min_confidence
+        valid: dict[str, bool] = {
+            arm: hand_valid(_hand_of(assigned.get(arm)), gate) for arm in ARM_NAMES
+        }
+        # Only a palm raised after the latest halt request may resume (the watchdog checks too).
+        gesture = self.gestures.update(frame, now, resume_after=self.watchdog.halt_since)
         if gesture is not None:
             out.gesture = gesture
             out.transitions += self.watchdog.on_gesture(gesture, now)
-        out.transitions += self.watchdog.on_frame(frame, now)
+        out.transitions += self.watchdog.on_frame(valid, now)
         self._after_transitions(out.transitions)
-        assigned = self.assigner.assign(frame, now)
         device_t_s = frame.timestamp_us / 1e6
         for arm in ARM_NAMES:
             if self.watchdog.take_reanchor(arm):

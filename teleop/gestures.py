@@ -8,6 +8,9 @@ Two gestures drive the safety layer (see ``docs/safety.md``):
   firing while the operator works.
 * **resume**: a palm turned up (``palmNormal.y`` high) on **either** hand, held for
   ``resume_hold_s``. The hand may be open or closed (real palm-up frames are often fists).
+  With ``resume_after`` (the engine passes the watchdog's ``halt_since``) only palms that
+  turned up strictly after that time count, so a palm already up when the halt came never
+  resumes it. The event carries ``since``, when its palm turned up.
 
 Every condition has hysteresis (enter at one threshold, leave at a looser one), a hand that is
 missing or below ``min_confidence`` breaks any hold it takes part in, and so does a re-acquired
@@ -89,11 +92,16 @@ class GestureParams:
 
 @dataclass(frozen=True)
 class GestureEvent:
-    """A recognised gesture: ``kind`` at ``at`` (caller's clock); ``hand`` did the resume."""
+    """A recognised gesture: ``kind`` at ``at`` (caller's clock); ``hand`` did the resume.
+
+    ``since`` is when the completed hold began (caller's clock): for a resume, when that hand's
+    palm turned up; for a halt, when the halt pose began. None when not known.
+    """
 
     kind: GestureKind
     at: float
     hand: HandType | None = None
+    since: float | None = None
 
 
 @dataclass
@@ -132,6 +140,7 @@ class GestureClassifier:
         self._halt_since: float | None = None
         self._halt_fired = False
         self._resume_fired = False
+        self._resume_after: float | None = None
         self._now: float | None = None
 
     def reset(self) -> None:
@@ -164,9 +173,18 @@ class GestureClassifier:
 
     @property
     def resume_since(self) -> float | None:
-        """When the longest unbroken palm-up hold of either hand began, or None."""
-        starts = [tr.up_since for tr in self._tracks.values() if tr.up_since is not None]
+        """When the longest unbroken palm-up hold that counts (see ``update``) began, or None."""
+        starts = [since for since, _ in self._resume_holds()]
         return min(starts) if starts else None
+
+    def _resume_holds(self) -> list[tuple[float, HandType]]:
+        """The palm-up holds that count: unbroken, and begun after ``resume_after`` if set."""
+        after = self._resume_after
+        return [
+            (tr.up_since, hand_type)
+            for hand_type, tr in self._tracks.items()
+            if tr.up_since is not None and (after is None or tr.up_since > after)
+        ]
 
     def _progress(self, since: float | None, fired: bool, hold: float) -> float:
         if since is None or self._now is None:
@@ -177,11 +195,20 @@ class GestureClassifier:
 
     # -- update --------------------------------------------------------------------------
 
-    def update(self, frame: Frame, now: float) -> GestureEvent | None:
-        """Feed one frame received at ``now`` (s); return the gesture it completes, if any."""
+    def update(
+        self, frame: Frame, now: float, resume_after: float | None = None
+    ) -> GestureEvent | None:
+        """Feed one frame received at ``now`` (s); return the gesture it completes, if any.
+
+        ``resume_after``: only palm-up holds that began strictly after this time (caller's
+        clock) count towards a resume; the engine passes the time of the latest halt request.
+        """
         if not math.isfinite(now):
             raise ValueError(f"now must be a finite number of seconds, got {now!r}")
+        if resume_after is not None and not math.isfinite(resume_after):
+            raise ValueError(f"resume_after must be a finite time or None, got {resume_after!r}")
         self._now = now
+        self._resume_after = resume_after
         p = self.params
         t_dev = frame.timestamp_us / 1e6
         for hand_type in _HAND_TYPES:
@@ -201,13 +228,11 @@ class GestureClassifier:
                 self._halt_since = now
             if not self._halt_fired and now - self._halt_since >= p.halt_hold_s:
                 self._halt_fired = True
-                event = GestureEvent("halt", now)
+                event = GestureEvent("halt", now, since=self._halt_since)
 
-        held = [
-            (tr.up_since, hand_type)
-            for hand_type, tr in self._tracks.items()
-            if tr.up_since is not None
-        ]
+        # One resume per stretch of palm-up holds that count; it re-arms when none is left
+        # (palms lowered, or a new halt making the held ones too early).
+        held = self._resume_holds()
         if not held:
             self._resume_fired = False
         elif not self._resume_fired:
@@ -215,7 +240,7 @@ class GestureClassifier:
             if now - since >= p.resume_hold_s:
                 self._resume_fired = True
                 # Never together with a halt: a palm that is up is not down.
-                event = event or GestureEvent("resume", now, hand_type)
+                event = event or GestureEvent("resume", now, hand_type, since=since)
         return event
 
     def _update_track(self, track: _HandTrack, hand: Hand | None, t_dev: float, now: float) -> None:

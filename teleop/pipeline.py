@@ -159,6 +159,7 @@ def build_engine(settings: Settings, calibrations: dict[ArmName, Similarity | No
                 clamp_timeout_s=s.clamp_timeout_s,
                 freeze_scope=s.freeze_scope,
                 min_confidence=s.min_confidence,
+                gesture_resumes=s.gesture_resumes,
             )
         ),
         assigner=HandAssigner(),

@@ -154,6 +154,8 @@ class SafetySettings(_Model):
     occlusion_timeout_s: Annotated[float, Field(ge=0.02, le=2.0, allow_inf_nan=False)] = 0.2
     clamp_timeout_s: Annotated[float, Field(ge=0.1, le=10.0, allow_inf_nan=False)] = 1.0
     freeze_scope: Literal["both", "affected"] = "both"
+    # Which halts the palm-up resume gesture may clear; the others need `teleop resume`.
+    gesture_resumes: Literal["gesture_halts", "any_halt", "never"] = "gesture_halts"
     min_confidence: Annotated[float, Field(ge=0.0, le=1.0, allow_inf_nan=False)] = 0.5
     still_speed_mm_s: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = 60.0
     grab_close_at: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] = 0.8

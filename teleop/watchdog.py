@@ -14,6 +14,10 @@ are kept, and the state is the highest one that holds.
 * ``HALT`` latch (both arms together): the halt gesture, operator ``halt``, one arm's RTDE link
   lost, or a reset. Cleared only by a resume (gesture or operator), which is refused while a
   protective stop is latched, an arm link is down or a controller reports a non-normal mode.
+  The resume *gesture* is refused, in addition, unless its palm turned up strictly after the
+  latest halt request (and after the latest arm link return while halted), and unless every
+  halt request since the latch is one ``gesture_resumes`` lets the gesture clear: by default
+  only halt-gesture halts; operator, link-loss and reset halts need an operator ``resume``.
 * ``FREEZE`` conditions (live, not latched): waiting for both hands at start, a hand without a
   valid frame for more than ``occlusion_timeout_s`` (freezing both arms, or only the affected
   one with ``freeze_scope="affected"``), the tracking link or the arm's own link down, or the
@@ -46,10 +50,13 @@ from teleop.arms.base import (
     SAFETY_MODE_REDUCED,
     STOPPING_SAFETY_MODES,
 )
-from teleop.frames import ARM_NAMES, ArmName, Frame
+from teleop.frames import ARM_NAMES, ArmName, Frame, Hand
 from teleop.gestures import GestureEvent, GestureKind
 
 ArmAction = Literal["stream", "hold", "servo_stop", "protective_stop"]
+GestureResumes = Literal["gesture_halts", "any_halt", "never"]
+GESTURE_RESUMES: tuple[GestureResumes, ...] = ("gesture_halts", "any_halt", "never")
+HaltKind = Literal["gesture", "operator", "link", "reset"]
 OperatorCommand = Literal["halt", "resume", "reset"]
 OPERATOR_COMMANDS: tuple[OperatorCommand, ...] = ("halt", "resume", "reset")
 
@@ -120,6 +127,10 @@ class WatchdogParams:
     reset_unlocks_protective_stop: bool = True
     # An arm does not run until its controller has reported a normal safety mode.
     require_safety_mode: bool = True
+    # Which halts the resume gesture may clear: "gesture_halts" (only halts made by the halt
+    # gesture), "any_halt" (also operator, arm-link-loss and post-reset halts) or "never"
+    # (only an operator resume clears a halt). The others need ``teleop resume``.
+    gesture_resumes: GestureResumes = "gesture_halts"
 
     def __post_init__(self) -> None:
         for name in ("occlusion_timeout_s", "clamp_timeout_s"):
@@ -137,6 +148,17 @@ class WatchdogParams:
             )
         if self.normal_safety_modes & self.stopping_safety_modes:
             raise ValueError("WatchdogParams: a safety mode cannot be both normal and stopping")
+        if self.gesture_resumes not in GESTURE_RESUMES:
+            raise ValueError(
+                f"WatchdogParams.gesture_resumes must be one of {', '.join(GESTURE_RESUMES)}, "
+                f"got {self.gesture_resumes!r}"
+            )
+
+    def gesture_may_resume(self, kind: HaltKind) -> bool:
+        """Whether the resume gesture may clear a halt of this kind under ``gesture_resumes``."""
+        if self.gesture_resumes == "any_halt":
+            return True
+        return self.gesture_resumes == "gesture_halts" and kind == "gesture"
 
 
 @dataclass(frozen=True)
@@ -170,6 +192,17 @@ class CommandResult:
     transitions: tuple[Transition, ...] = ()
 
 
+def hand_valid(hand: Hand | None, min_confidence: float) -> bool:
+    """Whether a hand counts as a valid sighting: present, confident enough and finite."""
+    return (
+        hand is not None
+        and hand.confidence >= min_confidence
+        and all(
+            math.isfinite(v) for v in (*hand.palm_position, *hand.palm_normal, hand.grab_strength)
+        )
+    )
+
+
 def _check_time(now: float) -> None:
     if not (isinstance(now, int | float) and math.isfinite(now)):
         raise ValueError(f"now must be a finite number of seconds, got {now!r}")
@@ -185,6 +218,10 @@ class Watchdog:
         self._protective: str | None = None
         self._fault: str | None = None
         self._halt: dict[ArmName, str | None] = {arm: None for arm in ARM_NAMES}
+        # While the halt latch is set: the latest halt request (or arm link return), after which
+        # a resume gesture's palm-up must have begun, and whether only an operator may resume.
+        self._halt_since: float | None = None
+        self._halt_needs_operator = False
         self._last_valid: dict[ArmName, float | None] = {arm: None for arm in ARM_NAMES}
         self._tracking_up = True
         self._link_up: dict[ArmName, bool] = {arm: True for arm in ARM_NAMES}
@@ -240,6 +277,17 @@ class Watchdog:
         """What latched the protective stop, or None when none is latched."""
         return self._protective
 
+    @property
+    def halt_since(self) -> float | None:
+        """While halted: the latest halt request or arm link return; a resume gesture counts
+        only if its palm turned up after it. None when no halt is latched."""
+        return self._halt_since
+
+    @property
+    def halt_needs_operator(self) -> bool:
+        """True while a halt is latched that only an operator ``resume`` may clear."""
+        return self._halt_since is not None and self._halt_needs_operator
+
     def overall_state(self) -> SafetyState:
         """The highest-priority state of the two arms."""
         return max(self._state.values(), key=lambda s: s.priority)
@@ -264,6 +312,12 @@ class Watchdog:
             "arms": arms,
             "tracking_link": self._tracking_up,
             "protective_stop": self._protective,
+            "halt": None
+            if self._halt_since is None
+            else {
+                "since": self._halt_since,
+                "resume_by": "operator" if self._halt_needs_operator else "gesture or operator",
+            },
             "fault": self._fault,
             "at": self._now,
         }
@@ -273,9 +327,11 @@ class Watchdog:
     def on_frame(self, hands: Mapping[str, bool] | Frame, now: float) -> list[Transition]:
         """A tracking frame arrived: which arms have a valid hand in it.
 
-        ``hands`` maps arm -> True when that arm's hand is present, finite and confident (the
-        mapping stage decides which hand drives which arm); a Frame is also accepted, with the
-        left hand driving the left arm and validity judged with ``min_confidence``.
+        ``hands`` maps arm -> True when the hand *assigned to that arm* is present, finite and
+        confident (see ``hand_valid``); the engine computes the assignment first, so the
+        watchdog judges the same hand that drives the arm. A Frame is also accepted, with the
+        hand of each raw type standing for that arm (no swap hysteresis: for tests and tools
+        only, the service goes through the engine).
         """
         t = self._advance(now)
         valid = self._validity(hands)
@@ -293,16 +349,38 @@ class Watchdog:
         return self._commit(t, "")
 
     def on_gesture(self, event: GestureEvent | GestureKind, now: float) -> list[Transition]:
-        """A gesture was recognised: halt both arms, or resume (silently ignored if refused)."""
+        """A gesture was recognised: halt both arms, or resume (silently ignored if refused).
+
+        A resume is refused, besides the reasons an operator resume is, unless ``event.since``
+        (when the palm turned up) is strictly after ``halt_since`` and the halt is one the
+        gesture may clear (``gesture_resumes``). A bare ``"resume"`` has no ``since`` and is
+        always refused; the hold's length is the classifier's to check.
+        """
         t = self._advance(now)
         kind = event.kind if isinstance(event, GestureEvent) else event
         if kind == "halt":
-            return self._halt_all({arm: "halt gesture" for arm in ARM_NAMES}, t)
+            return self._halt_all({arm: "halt gesture" for arm in ARM_NAMES}, t, "gesture")
         if kind == "resume":
-            if self._resume_blocker() is not None:
+            since = event.since if isinstance(event, GestureEvent) else None
+            if self.gesture_resume_blocker(since) is not None:
                 return self._commit(t, "")
             return self._resume(t, "resume gesture")
         raise ValueError(f"unknown gesture {kind!r}; expected 'halt' or 'resume'")
+
+    def gesture_resume_blocker(self, since: float | None) -> str | None:
+        """Why a resume gesture whose palm turned up at ``since`` would be refused, or None."""
+        blocker = self._resume_blocker()
+        if blocker is not None:
+            return blocker
+        if self._halt_needs_operator:
+            return (
+                f"this halt needs an operator resume (gesture_resumes = "
+                f"{self.params.gesture_resumes!r})"
+            )
+        halted_at = self._halt_since
+        if since is None or halted_at is None or not since > halted_at:
+            return "the palm must turn up after the halt; lower it and raise it again"
+        return None
 
     def on_clamp(self, arm: ArmName, pinned_since: float | None, now: float) -> list[Transition]:
         """The mapping reports since when the arm's target is pinned at the boundary (None: free).
@@ -357,9 +435,14 @@ class Watchdog:
             self._halt_all(
                 {arm: f"{arm} arm link lost", other: f"{other} arm halted: {arm} arm link lost"},
                 t,
+                "link",
                 commit=False,
             )
         elif up:
+            if not self._link_up[arm] and self._halt_since is not None:
+                # A resume gesture counts only from the link's return: a palm raised while the
+                # arm was unreachable does not resume it.
+                self._halt_since = t
             self._link_up[arm] = True
             self._ever_up[arm] = True
         return self._commit(t, "")
@@ -376,7 +459,7 @@ class Watchdog:
         """An operator command: ``halt``, ``resume`` or ``reset``; says whether it was accepted."""
         t = self._advance(now)
         if command == "halt":
-            transitions = self._halt_all({arm: "operator halt" for arm in ARM_NAMES}, t)
+            transitions = self._halt_all({arm: "operator halt" for arm in ARM_NAMES}, t, "operator")
             if self._protective is not None:
                 return CommandResult(
                     command, True, "already in protective stop", tuple(transitions)
@@ -397,6 +480,7 @@ class Watchdog:
             self._protective = None
             for arm in ARM_NAMES:
                 self._halt[arm] = cause
+            self._note_halt_request("reset", t)
             return CommandResult(
                 command,
                 True,
@@ -427,18 +511,8 @@ class Watchdog:
 
     def _validity(self, hands: Mapping[str, bool] | Frame) -> dict[ArmName, bool]:
         if isinstance(hands, Frame):
-            valid: dict[ArmName, bool] = {}
-            for arm in ARM_NAMES:
-                hand = hands.hand(arm)
-                valid[arm] = (
-                    hand is not None
-                    and hand.confidence >= self.params.min_confidence
-                    and all(
-                        math.isfinite(v)
-                        for v in (*hand.palm_position, *hand.palm_normal, hand.grab_strength)
-                    )
-                )
-            return valid
+            gate = self.params.min_confidence
+            return {arm: hand_valid(hands.hand(arm), gate) for arm in ARM_NAMES}
         for key in hands:
             self._arm(key)
         return {arm: bool(hands.get(arm, False)) for arm in ARM_NAMES}
@@ -448,16 +522,27 @@ class Watchdog:
             self._protective = cause
 
     def _halt_all(
-        self, causes: Mapping[ArmName, str], t: float, *, commit: bool = True
+        self, causes: Mapping[ArmName, str], t: float, kind: HaltKind, *, commit: bool = True
     ) -> list[Transition]:
         for arm in ARM_NAMES:
             if self._halt[arm] is None:
                 self._halt[arm] = causes[arm]
+        self._note_halt_request(kind, t)
         return self._commit(t, "") if commit else []
+
+    def _note_halt_request(self, kind: HaltKind, t: float) -> None:
+        """Every halt request, even while already halted, restarts the resume gesture's count
+        and can only make the halt stricter (an operator halt on top of a gesture halt needs
+        an operator resume by default); the first cause stays the one shown."""
+        self._halt_since = t
+        if not self.params.gesture_may_resume(kind):
+            self._halt_needs_operator = True
 
     def _resume(self, t: float, reason: str) -> list[Transition]:
         for arm in ARM_NAMES:
             self._halt[arm] = None
+        self._halt_since = None
+        self._halt_needs_operator = False
         return self._commit(t, reason)
 
     def _mode_problem(self, arm: ArmName) -> str | None:

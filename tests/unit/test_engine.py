@@ -188,3 +188,52 @@ def test_property_run_exercised_the_mapping() -> None:
     if TARGETS_SEEN[0] == 0:
         test_random_streams_never_jump_and_never_move_when_stopped()
     assert TARGETS_SEEN[0] > 100
+
+
+def _swap_run(freeze_scope: str) -> tuple[Engine, list[tuple[float, set[str]]]]:
+    """Hand 2 (on the right arm) turns unconfident at 30 ms; from 50 ms both hands report each
+    other's type, inside the assigner's 200 ms swap hold, so each stays on its arm."""
+    settings_ = Settings.model_validate({"safety": {"freeze_scope": freeze_scope}})
+    engine = build_engine(settings_, {"left": None, "right": None})
+    for arm in ARM_NAMES:
+        engine.on_arm_link(arm, True, 0.0)
+        engine.on_telemetry(arm, _telemetry(kinematics.HOME_POSE), 0.0)
+    targeted: list[tuple[float, set[str]]] = []
+    for i in range(25):  # 0 .. 0.24 s every 10 ms (the swap hold ends at 0.25 s)
+        t = i / 100
+        swapped = t >= 0.05
+        left_hand = _hand(1, "right" if swapped else "left", -100, 200, 0, TILTED)
+        confidence = 0.3 if t >= 0.03 else 0.9
+        right_hand = _hand(
+            2, "left" if swapped else "right", 100, 200, 0, TILTED, confidence=confidence
+        )
+        out = engine.on_frame(Frame(i, round(t * 1e6), 0, (left_hand, right_hand)), t)
+        engine.tick(t)
+        targeted.append((t, set(out.targets)))
+    return engine, targeted
+
+
+def test_watchdog_judges_the_hand_the_mapping_assigned_to_the_arm() -> None:
+    """The watchdog and the mapping agree on which hand drives which arm (issue 12).
+
+    Hand 1 drives the left arm and hand 2 the right. Hand 2 drops below the confidence gate
+    at 30 ms (last valid at 20 ms); from 50 ms both report the other type and the assigner keeps
+    each on its arm (swap hysteresis). The right arm must freeze once hand 2 has been invalid
+    for more than 200 ms (at 230 ms), and the left arm, driven by the confident hand 1, keeps
+    running. Judging by the raw type, the watchdog saw a valid "right" hand (hand 1) and an
+    invalid "left" one, so it let the unconfident hand 2 drive the right arm.
+    """
+    engine, targeted = _swap_run("affected")
+    assert engine.watchdog.state("right") is SafetyState.FREEZE
+    assert engine.watchdog.cause("right") == "right hand: no valid frame for more than 0.2 s"
+    assert engine.watchdog.state("left") is SafetyState.RUN
+    assert [t for t, arms in targeted if "right" in arms][-1] == 0.22
+    assert all("left" in arms for _, arms in targeted[1:])
+
+
+def test_assigned_validity_with_both_scope_names_the_arm_of_the_unconfident_hand() -> None:
+    """With freeze_scope='both' both arms freeze, and the cause names the arm whose assigned
+    hand went invalid (the right one), not the arm of the raw type."""
+    engine, _ = _swap_run("both")
+    assert engine.watchdog.state("left") is SafetyState.FREEZE
+    assert engine.watchdog.cause("left") == "right hand: no valid frame for more than 0.2 s"

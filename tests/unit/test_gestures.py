@@ -95,7 +95,7 @@ def test_halt_fires_at_501_ms_not_499_ms() -> None:
     assert f.at(start + 0.499, *both_down()) is None
     assert f.clf.halt_progress == pytest.approx(0.998)
     event = f.at(start + 0.501, *both_down())
-    assert event == GestureEvent("halt", start + 0.501, None)
+    assert event == GestureEvent("halt", start + 0.501, None, since=start)
     assert f.clf.halt_progress == 1.0
 
 
@@ -254,7 +254,7 @@ def test_resume_fires_at_401_ms_not_399_ms_with_either_hand() -> None:
         f.run(0.01, 0.39, up, hand(other))
         assert f.at(0.399, up, hand(other)) is None
         assert f.clf.resume_progress == pytest.approx(0.9975)
-        assert f.at(0.401, up, hand(other)) == GestureEvent("resume", 0.401, hand_type)
+        assert f.at(0.401, up, hand(other)) == GestureEvent("resume", 0.401, hand_type, since=0.0)
 
 
 def test_resume_works_with_only_one_hand_in_view() -> None:
@@ -296,6 +296,68 @@ def test_resume_hold_passes_between_hands_only_if_unbroken() -> None:
     assert f.events == []
     f.run(0.6, 0.75, hand("left"), hand("right", normal=UP))
     assert [(e.kind, e.hand) for e in f.events] == [("resume", "right")]
+
+
+class AfterFeeder(Feeder):
+    """A Feeder that passes ``resume_after`` from ``after_from`` on (as the engine does once a
+    halt is latched)."""
+
+    def __init__(self, after: float, after_from: float) -> None:
+        super().__init__()
+        self.after, self.after_from = after, after_from
+
+    def at(self, now: float, *hands: Hand) -> GestureEvent | None:
+        self.frame_id += 1
+        frame = Frame(self.frame_id, round(now * 1e6), round(now * 1e9), hands)
+        after = self.after if now >= self.after_from else None
+        event = self.clf.update(frame, now, resume_after=after)
+        if event is not None:
+            self.events.append(event)
+        return event
+
+
+def test_a_palm_up_before_resume_after_never_fires() -> None:
+    """A palm that turned up before ``resume_after`` (the halt) does not fire however long it is
+    held, and does not mask the other hand raised after it; each event names its palm-up start."""
+    f = AfterFeeder(after=0.15, after_from=0.15)
+    f.run(0.0, 0.25, hand("left", normal=UP), hand("right"))
+    assert f.clf.resume_since is None and f.clf.resume_progress == 0.0
+    f.run(0.25, 2.0, hand("left", normal=UP), hand("right", normal=UP))
+    assert [(e.kind, e.hand, e.at, e.since) for e in f.events] == [("resume", "right", 0.65, 0.25)]
+
+
+def test_a_palm_at_resume_after_does_not_count() -> None:
+    """Strictly after: a palm that turned up at the very time of the halt does not count."""
+    f = AfterFeeder(after=0.0, after_from=0.0)
+    f.run(0.0, 1.0, hand("left", normal=UP))
+    assert f.events == []
+
+
+def test_a_new_halt_rearms_the_resume_for_palms_raised_after_it() -> None:
+    """A palm held up fired once while running (ignored there); after a halt that palm no longer
+    counts, and lowering and raising it again fires a new resume."""
+    f = AfterFeeder(after=0.5, after_from=0.5)
+    f.run(0.0, 1.0, hand("left", normal=UP))
+    assert [(e.at, e.since) for e in f.events] == [(0.4, 0.0)]
+    f.at(1.0, hand("left", normal=SIDE))
+    f.run(1.2, 1.7, hand("left", normal=UP))
+    assert [(e.at, e.since) for e in f.events] == [(0.4, 0.0), (1.6, 1.2)]
+
+
+def test_resume_after_must_be_finite() -> None:
+    """A NaN resume_after is refused."""
+    with pytest.raises(ValueError, match="resume_after"):
+        GestureClassifier().update(Frame(1, 0, 0, ()), 0.0, resume_after=math.nan)
+
+
+def test_lowering_the_palm_rearms_the_resume() -> None:
+    """Only lowering the palm re-arms a resume that fired; raising it again starts a new hold."""
+    f = Feeder()
+    f.run(0.0, 1.0, hand("left", normal=UP))
+    f.run(1.0, 1.25, hand("left", normal=UP, grab=1.0), hand("right"))  # still up: no new hold
+    f.at(1.25, hand("left", normal=SIDE))
+    f.run(1.4, 2.0, hand("left", normal=UP))
+    assert [(e.at, e.since) for e in f.events] == [(0.4, 0.0), (1.8, 1.4)]
 
 
 def test_reset_breaks_holds() -> None:

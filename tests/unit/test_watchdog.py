@@ -228,7 +228,9 @@ def test_halt_gesture_halts_both_and_resume_gesture_runs_with_reanchor() -> None
     assert wd.arm_action("left") == "servo_stop" and not wd.accepts_targets("right")
     assert wd.cause("left") == "halt gesture"
     assert wd.on_frame(BOTH, 0.2) == [], "frames never leave HALT"
-    out = wd.on_gesture("resume", 0.3)
+    assert wd.on_gesture("resume", 0.3) == [], "a resume without its palm-up start is refused"
+    wd.on_frame(BOTH, 0.5)
+    out = wd.on_gesture(GestureEvent("resume", 0.55, "left", since=0.15), 0.55)
     assert moves(out) == [("left", "HALT", "RUN"), ("right", "HALT", "RUN")]
     assert out[0].cause == "resume gesture"
     assert wd.take_reanchor("left") and wd.take_reanchor("right")
@@ -671,9 +673,10 @@ class WatchdogMachine(RuleBasedStateMachine):
     def tick(self) -> None:
         self._check(self.wd.tick(self.t))
 
-    @rule(kind=st.sampled_from(["halt", "resume"]))
-    def gesture(self, kind: str) -> None:
-        self._check(self.wd.on_gesture(kind, self.t), resume_ok=kind == "resume")  # type: ignore[arg-type]
+    @rule(kind=st.sampled_from(["halt", "resume"]), ago=st.sampled_from([0.4, 0.6, 1.5, 5.0]))
+    def gesture(self, kind: str, ago: float) -> None:
+        event = GestureEvent(kind, self.t, "left", since=self.t - ago)  # type: ignore[arg-type]
+        self._check(self.wd.on_gesture(event, self.t), resume_ok=kind == "resume")
 
     @rule(arm=arms, ago=st.one_of(st.none(), st.sampled_from([0.0, 0.5, 0.99, 1.01, 3.0])))
     def clamp(self, arm: ArmName, ago: float | None) -> None:
