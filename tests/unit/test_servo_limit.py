@@ -229,9 +229,10 @@ def _follow(positions_m: list[float], carry: bool = True) -> np.ndarray:
             frame += 1
             reference.new_target((positions_m[frame], *HOME[1:]), frame * FRAME_NS)
         goal, velocity, stop_at = reference.next()
-        if not carry:  # the target held still between frames
-            goal, velocity, stop_at = (positions_m[frame], *HOME[1:]), (0.0, 0.0, 0.0), None
-        xs.append(limiter.step(goal, velocity, stop_at)[0])
+        if carry:
+            xs.append(limiter.step(goal, velocity, stop_at)[0])
+        else:  # the target held still between frames
+            xs.append(limiter.step((positions_m[frame], *HOME[1:]))[0])
     return np.array(xs)
 
 
