@@ -16,12 +16,22 @@ the client still sends is read and dropped, so the answer is not lost to a conne
 as is a client that sends nothing within ``read_timeout_s``. The server keeps serving either
 way.
 
-Who may command the daemon: the socket file is created with mode 0600 (bound under a temporary
-name, restricted, then renamed into place, so it is never reachable with looser permissions),
-so only the daemon's user (and root) can connect; on Linux the server also checks each peer's
-credentials (``SO_PEERCRED``) and refuses any other uid, should the file mode ever be loosened.
-A stale socket left by a crashed daemon is replaced, a live one or any other kind of file is
-refused. ``close()`` removes the file if it is still ours.
+Who may command the daemon: the socket file is created with mode ``mode`` (0600 by default;
+the daemon passes ``control.socket_mode``, 0660 by default) and, with ``group``, handed to
+that group; it is bound under a temporary name, restricted, then renamed into place, so it is
+never reachable with looser permissions. So only the daemon's user, root and (with 0660)
+members of the socket's group can connect; on Linux the server also checks each peer's
+credentials (``SO_PEERCRED``, and the supplementary groups of the peer process) and refuses
+anyone else, should the file mode ever be loosened. A stale socket left by a crashed daemon is
+replaced, a live one or any other kind of file is refused. ``close()`` removes the file if it
+is still ours.
+
+Where the socket lives (`default_socket_path`, the runtime directory of `runtime_directory`):
+``$RUNTIME_DIRECTORY`` (set by systemd for ``RuntimeDirectory=teleop``), else ``/run/teleop/``
+when it exists (a packaged install, or a Docker volume mounted there), else
+``$XDG_RUNTIME_DIR`` (a desktop session), else the fallback ``/tmp/teleop-<uid>.sock``. A
+client finds the daemon the same way; an operator of another user, whose own
+``$XDG_RUNTIME_DIR`` differs, finds it in ``/run/teleop/``.
 
 ``send_command`` is the synchronous client the ``teleop halt|resume|reset|status`` commands
 use; it raises ``DaemonNotRunningError`` (a ``ConnectionError``) when no daemon listens. The
@@ -61,6 +71,8 @@ __all__ = [
     "RequestError",
     "default_socket_path",
     "parse_request",
+    "resolve_group",
+    "runtime_directory",
     "send_command",
 ]
 
@@ -87,12 +99,45 @@ class RequestError(ControlError):
     """A malformed request line; the message says what is wrong (it is sent to the client)."""
 
 
-def default_socket_path() -> Path:
-    """``$XDG_RUNTIME_DIR/teleop.sock`` if that dir exists, else ``/tmp/teleop-<uid>.sock``."""
+SYSTEM_RUNTIME_DIR = Path("/run/teleop")
+SOCKET_NAME = "teleop.sock"
+
+
+def runtime_directory() -> Path | None:
+    """The daemon's runtime directory: ``$RUNTIME_DIRECTORY`` (systemd; its first entry),
+    else ``/run/teleop`` if it exists, else ``$XDG_RUNTIME_DIR``; None when none exists."""
+    systemd = os.environ.get("RUNTIME_DIRECTORY", "").split(":")[0]
+    if systemd and Path(systemd).is_dir():
+        return Path(systemd)
+    if SYSTEM_RUNTIME_DIR.is_dir():
+        return SYSTEM_RUNTIME_DIR
     runtime = os.environ.get("XDG_RUNTIME_DIR")
     if runtime and Path(runtime).is_dir():
-        return Path(runtime) / "teleop.sock"
+        return Path(runtime)
+    return None
+
+
+def default_socket_path() -> Path:
+    """``teleop.sock`` in the `runtime_directory`, else ``/tmp/teleop-<uid>.sock``."""
+    directory = runtime_directory()
+    if directory is not None:
+        return directory / SOCKET_NAME
     return Path(f"/tmp/teleop-{os.getuid()}.sock")
+
+
+def resolve_group(group: str) -> int:
+    """The gid of a group name or number; ControlError naming it when there is none."""
+    import grp
+
+    if group.isdigit():
+        return int(group)
+    try:
+        return grp.getgrnam(group).gr_gid
+    except KeyError:
+        raise ControlError(
+            f"control.socket_group = {group!r}: no such group on this machine "
+            "(create it, or leave socket_group empty)"
+        ) from None
 
 
 def _check_path_length(path: Path) -> None:
@@ -237,16 +282,29 @@ def parse_request(line: bytes) -> str:
     return cmd
 
 
-def _peer_uid(writer: asyncio.StreamWriter) -> int | None:
-    """The uid of the process at the other end (Linux ``SO_PEERCRED``), None where unknown."""
+def _peer_credentials(writer: asyncio.StreamWriter) -> tuple[int, int, int] | None:
+    """``(pid, uid, gid)`` of the process at the other end (Linux ``SO_PEERCRED``), None
+    where unknown."""
     peercred = getattr(socket, "SO_PEERCRED", None)
     sock = writer.get_extra_info("socket")
     if peercred is None or sock is None:
         return None
     size = struct.calcsize("3i")
     creds = sock.getsockopt(socket.SOL_SOCKET, peercred, size)
-    _pid, uid, _gid = struct.unpack("3i", creds[:size])
-    return int(uid)
+    pid, uid, gid = struct.unpack("3i", creds[:size])
+    return int(pid), int(uid), int(gid)
+
+
+def _process_groups(pid: int) -> set[int]:
+    """The supplementary groups of a process (``/proc/<pid>/status``), empty when unknown."""
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii", errors="replace") as status:
+            for line in status:
+                if line.startswith("Groups:"):
+                    return {int(g) for g in line.split()[1:] if g.isdigit()}
+    except OSError:
+        pass
+    return set()
 
 
 class ControlServer:
@@ -266,8 +324,15 @@ class ControlServer:
         handler_timeout_s: float = 5.0,
         write_timeout_s: float = 2.0,
         max_clients: int = 8,
+        mode: int = 0o600,
+        group: str = "",
     ) -> None:
+        if mode not in (0o600, 0o660):
+            raise ValueError(f"control socket mode must be 0o600 or 0o660, got {oct(mode)}")
         self.path = Path(path)
+        self.mode = mode
+        self.group = group
+        self._gid: int | None = None  # the socket file's group, when the group may connect
         self._handler = handler
         self.read_timeout_s = read_timeout_s
         self.handler_timeout_s = handler_timeout_s
@@ -290,14 +355,16 @@ class ControlServer:
         return self._server is not None
 
     async def start(self) -> None:
-        """Create the socket file (mode 0600) and start accepting connections.
+        """Create the socket file (``mode``, ``group``) and start accepting connections.
 
-        Raises ControlError when the path is unusable or another daemon already listens on it.
+        Raises ControlError when the path is unusable, the group does not exist or another
+        daemon already listens on it.
         """
         import asyncio
 
         if self._server is not None:
             raise ControlError(f"control server on {self.path} is already started")
+        gid = resolve_group(self.group) if self.group else None
         path = self.path
         _check_path_length(path)
         if not path.parent.is_dir():
@@ -309,9 +376,13 @@ class ControlServer:
         try:
             sock.bind(os.fspath(tmp))
             os.chmod(tmp, 0o600)
+            if gid is not None:
+                os.chown(tmp, -1, gid)
+            os.chmod(tmp, self.mode)
             os.rename(tmp, path)
             info = os.stat(path)
             self._inode = (info.st_dev, info.st_ino)
+            self._gid = info.st_gid if self.mode & 0o060 else None
             sock.setblocking(False)
             self._server = await asyncio.start_unix_server(
                 self._serve_client, sock=sock, limit=MAX_REQUEST_BYTES
@@ -415,15 +486,26 @@ class ControlServer:
             await self._close_writer(writer)
 
     def _refusal(self, writer: asyncio.StreamWriter) -> str | None:
-        """Why this peer may not command the daemon (another uid than ours or root), or None."""
+        """Why this peer may not command the daemon, or None: our uid, root and (with a
+        group-accessible socket) members of the socket's group may."""
         try:
-            uid = _peer_uid(writer)
+            creds = _peer_credentials(writer)
         except OSError as exc:
             log.warning("control connection refused: peer credentials unknown (%s)", exc)
             return "permission denied: the peer's credentials cannot be read"
-        if uid is None or uid in (os.geteuid(), 0):
+        if creds is None:
+            return None
+        pid, uid, gid = creds
+        if uid in (os.geteuid(), 0):
+            return None
+        if self._gid is not None and (gid == self._gid or self._gid in _process_groups(pid)):
             return None
         log.warning("control connection refused: peer uid %d is not the daemon's user", uid)
+        if self._gid is not None:
+            return (
+                f"permission denied: uid {uid} is neither the daemon's user nor in the "
+                f"socket's group (gid {self._gid})"
+            )
         return f"permission denied: uid {uid} may not command this daemon"
 
     async def _requests(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -550,7 +632,8 @@ def send_command(path: str | os.PathLike[str], cmd: str, timeout: float = 2.0) -
             ) from exc
         except PermissionError as exc:
             raise ControlError(
-                f"permission denied on control socket {str(target)!r}: it belongs to another user"
+                f"permission denied on control socket {str(target)!r}: it belongs to another "
+                "user; an operator needs to be in its group (control.socket_group, mode 0660)"
             ) from exc
         except TimeoutError as exc:
             raise ControlError(

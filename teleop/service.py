@@ -35,7 +35,7 @@ from collections import deque
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -44,6 +44,7 @@ from teleop.arms.base import ArmDriver, Gripper, SetpointSent, Target, Telemetry
 from teleop.arms.simulated import SimulatedArm
 from teleop.arms.writer import ArmWriter
 from teleop.calibration import Similarity, load_calibration
+from teleop.console.actions import EXTRA_COMMANDS, record_operator, run_extra, start_console
 from teleop.control import ControlServer, default_socket_path
 from teleop.engine import Engine, EngineOutput
 from teleop.errors import CalibrationError, TeleopError
@@ -57,6 +58,9 @@ from teleop.recorder import Recorder
 from teleop.settings import ArmSettings, Settings, settings_to_toml
 from teleop.tracking import FrameLimits, TrackingClient, TrackingStats
 from teleop.watchdog import SafetyState, Transition
+
+if TYPE_CHECKING:
+    from teleop.console.server import ConsoleServer
 
 log = get_logger("teleop.service")
 GIL_SWITCH_INTERVAL_S = 0.0002
@@ -228,6 +232,10 @@ class Service:
         self.exit_code: int | None = None
         self._writer_fault: str | None = None
         self._start_halted = start_halted
+        # What the console shows (teleop.console.snapshot); set per frame, read at <= 30 Hz.
+        self.last_frame: Frame | None = None
+        self.last_output: EngineOutput | None = None
+        self.console: ConsoleServer | None = None
 
     # -- public ----------------------------------------------------------------------------
 
@@ -282,8 +290,14 @@ class Service:
                 log.warning("started halted: nothing moves until an operator resume")
             self._start_writers(loop)
             self._start_grippers()
-            control = ControlServer(self.control_path, self._on_control)
+            control = ControlServer(
+                self.control_path,
+                self.command,
+                mode=int(self.settings.control.socket_mode, 8),
+                group=self.settings.control.socket_group,
+            )
             await control.start()
+            self.console = await start_console(self)
             log.info(
                 "daemon started",
                 control=self.control_path,
@@ -411,6 +425,8 @@ class Service:
             pool.shutdown(wait=True, cancel_futures=True)
         if control is not None:
             await control.close()
+        if self.console is not None:
+            await self.console.close()
         if self.recorder is not None:
             log.info("stopping: recording")
             stats = await asyncio.to_thread(self.recorder.close)
@@ -509,6 +525,7 @@ class Service:
             writers[arm].set_target(Target(mapped.pose, frame.id, frame.received_ns))
 
         out = self.engine.on_frame(frame, now, hand_over)
+        self.last_frame, self.last_output = frame, out
         self._schedule_occlusion_check()
         self._apply(out.transitions)
         self._record_frame(frame, out)
@@ -675,6 +692,18 @@ class Service:
                     recorder.record(f"/{arm}/gripper", f.result()) if not f.exception() else None
                 )
             )
+
+    async def command(
+        self, cmd: str, source: str = "control socket", **args: Any
+    ) -> dict[str, Any]:
+        """An operator command from the control socket or the console: one path for both,
+        each recorded on /operator (`teleop.console.actions`)."""
+        if cmd in EXTRA_COMMANDS:
+            reply = await run_extra(self, cmd, args)
+        else:
+            reply = await self._on_control(cmd)
+        record_operator(self, source, cmd, args, reply)
+        return reply
 
     async def _on_control(self, command: str) -> dict[str, Any]:
         if command == "status":

@@ -7,7 +7,9 @@ the bad value and what is allowed.
 
 from __future__ import annotations
 
+import ipaddress
 import math
+import re
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -177,9 +179,98 @@ class RecordingSettings(_Model):
 
 
 class ControlSettings(_Model):
-    """The operator control channel (a Unix socket). Empty path: $XDG_RUNTIME_DIR or /tmp."""
+    """The operator control channel (a Unix socket).
+
+    An empty ``socket`` means the runtime directory: ``$RUNTIME_DIRECTORY`` (systemd
+    ``RuntimeDirectory=``), else ``/run/teleop/``, else ``$XDG_RUNTIME_DIR``, else
+    ``/tmp/teleop-<uid>.sock`` (`teleop.control.default_socket_path`). ``socket_mode`` 0660
+    lets members of ``socket_group`` (a group name or number; empty: the group the file gets,
+    the daemon's) run ``teleop halt``; 0600 keeps it to the daemon's user and root.
+    """
 
     socket: str = ""
+    socket_mode: Literal["0600", "0660"] = "0660"
+    socket_group: str = ""
+
+    @model_validator(mode="after")
+    def _check_group(self) -> ControlSettings:
+        group = self.socket_group
+        if group and not (group.isdigit() or _GROUP_NAME.fullmatch(group)):
+            raise ValueError(
+                f"socket_group = {group!r}: expected a group name (letters, digits, '_', '-', "
+                "'.'; not starting with '-') or a numeric gid"
+            )
+        if group and self.socket_mode == "0600":
+            raise ValueError(
+                f"socket_group = {group!r} with socket_mode = '0600': the group would get no "
+                "access; use socket_mode = '0660' or leave socket_group empty"
+            )
+        return self
+
+
+_GROUP_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]{0,31}")
+_ORIGIN = re.compile(r"(https?)://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+)(:[0-9]{1,5})?")
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+class ConsoleSettings(_Model):
+    """The operator console: a local web page served by the daemon (docs/console.md).
+
+    Bound to a loopback address unless ``allow_remote``; every control action needs the
+    token the daemon writes at each start (its URL is printed); the Host and Origin of every
+    request must be the console's own (or in ``allowed_origins``).
+    """
+
+    enabled: bool = True
+    host: str = "127.0.0.1"
+    port: Annotated[int, Field(ge=0, le=65535)] = 8765  # 0: any free port (the URL says which)
+    allow_remote: bool = False
+    # Extra origins (scheme://host[:port]) allowed to open the console, e.g. a reverse proxy.
+    allowed_origins: tuple[str, ...] = ()
+    update_rate_hz: Annotated[float, Field(ge=1, le=60, allow_inf_nan=False)] = 30.0
+    max_clients: Annotated[int, Field(ge=1, le=64)] = 8
+    commands_per_s: Annotated[float, Field(gt=0, le=100, allow_inf_nan=False)] = 5.0
+    command_burst: Annotated[int, Field(ge=1, le=100)] = 10
+    http_requests_per_s: Annotated[float, Field(gt=0, le=1000, allow_inf_nan=False)] = 50.0
+    max_auth_failures_per_min: Annotated[int, Field(ge=1, le=1000)] = 10
+    # The range of the relative-mode gain the page may set (robot m per hand m).
+    gain_min: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 0.5
+    gain_max: Annotated[float, Field(gt=0, le=10, allow_inf_nan=False)] = 3.0
+
+    @model_validator(mode="after")
+    def _check(self) -> ConsoleSettings:
+        host = self.host
+        if host != "localhost":
+            try:
+                ipaddress.ip_address(host)
+            except ValueError:
+                raise ValueError(
+                    f"host = {host!r}: expected an IP address (e.g. '127.0.0.1', '::1') or "
+                    "'localhost'"
+                ) from None
+        if not self.allow_remote and not _is_loopback(host):
+            raise ValueError(
+                f"host = {host!r} is not a loopback address; the console serves this machine "
+                "only unless allow_remote = true"
+            )
+        for origin in self.allowed_origins:
+            match = _ORIGIN.fullmatch(origin)
+            if match is None or (match[3] is not None and int(match[3][1:]) > 65535):
+                raise ValueError(
+                    f"allowed_origins entry {origin!r}: expected scheme://host[:port] with "
+                    "scheme http or https and no path (e.g. 'https://console.example:8443')"
+                )
+        if self.gain_min >= self.gain_max:
+            raise ValueError(f"gain_min ({self.gain_min}) must be below gain_max ({self.gain_max})")
+        return self
 
 
 class LoggingSettings(_Model):
@@ -209,6 +300,7 @@ class Settings(_Model):
     safety: SafetySettings = SafetySettings()
     recording: RecordingSettings = RecordingSettings()
     control: ControlSettings = ControlSettings()
+    console: ConsoleSettings = ConsoleSettings()
     logging: LoggingSettings = LoggingSettings()
     loop: LoopSettings = LoopSettings()
 

@@ -1,0 +1,559 @@
+// teleop operator console: live state over a WebSocket, canvas views, operator controls.
+// No framework and nothing fetched from elsewhere: this file, console.css and index.html
+// are all the page needs. Protocol: teleop/console/server.py.
+"use strict";
+
+(() => {
+  const HISTORY = 300; // sparkline points (10 s at 30 Hz)
+  const LAG_KEEP = 5000;
+  const COLOURS = { left: "#42a5f5", right: "#ff7043" };
+  const ARMS = ["left", "right"];
+
+  // What the tests and the operator's browser console can read.
+  const api = {
+    connected: false,
+    authorized: false,
+    config: null,
+    last: null, // the newest state message
+    states: 0, // state messages received
+    renders: 0, // states drawn
+    lags: [], // ms between the daemon reading a state and this page drawing it
+    replies: [],
+    stopPressedAt: [], // wall-clock ms of each STOP press
+    send: (message) => send(message),
+  };
+  window.teleopConsole = api;
+
+  const $ = (id) => document.getElementById(id);
+  const wallMs = () => performance.timeOrigin + performance.now();
+
+  // -- the token: from the URL the daemon printed (#token=... or ?token=), then kept for
+  // this tab only and removed from the address bar.
+  function takeToken() {
+    const fromHash = new URLSearchParams(location.hash.slice(1)).get("token");
+    const fromQuery = new URLSearchParams(location.search).get("token");
+    const token = fromHash || fromQuery;
+    if (token) {
+      sessionStorage.setItem("teleop-token", token);
+      history.replaceState(null, "", location.pathname);
+      return token;
+    }
+    return sessionStorage.getItem("teleop-token");
+  }
+  const token = takeToken();
+
+  // -- connection ------------------------------------------------------------------------
+  let ws = null;
+  let retryMs = 250;
+  let nextId = 1;
+  const pending = new Map();
+
+  function connect() {
+    ws = new WebSocket(`ws://${location.host}/ws`);
+    ws.onopen = () => {
+      api.connected = true;
+      retryMs = 250;
+      setPill("link", "connected", "ok");
+      document.body.classList.remove("disconnected");
+      if (token) send({ type: "auth", token });
+      else setPill("auth", "view only: no token", "off");
+    };
+    ws.onmessage = (event) => onMessage(JSON.parse(event.data));
+    ws.onclose = (event) => {
+      api.connected = false;
+      api.authorized = false;
+      document.body.classList.add("disconnected");
+      setPill("link", `disconnected${event.reason ? ": " + event.reason : ""}`, "bad");
+      updateButtons();
+      if (event.code === 1008) {
+        setPill("auth", "refused: wrong or missing token", "bad");
+        return; // a refused token will not get better by retrying
+      }
+      setTimeout(connect, retryMs);
+      retryMs = Math.min(retryMs * 2, 4000);
+    };
+  }
+
+  function send(message) {
+    if (!ws || ws.readyState !== WebSocket.OPEN) return false;
+    ws.send(JSON.stringify(message));
+    return true;
+  }
+
+  function command(cmd, extra) {
+    const id = nextId++;
+    const message = Object.assign({ type: "cmd", id, cmd }, extra || {});
+    pending.set(id, { cmd, at: wallMs() });
+    if (!send(message)) {
+      showMessage(`${cmd}: not sent, no connection to the daemon (use \`teleop ${cmd === "halt" ? "halt" : cmd}\`)`, false);
+      pending.delete(id);
+    }
+    return id;
+  }
+
+  function onMessage(message) {
+    switch (message.type) {
+      case "config":
+        api.config = message;
+        configure(message);
+        break;
+      case "auth":
+        api.authorized = !!message.ok;
+        setPill("auth", message.ok ? "controls enabled" : message.message, message.ok ? "ok" : "bad");
+        if (!message.ok) showMessage(message.message, false);
+        updateButtons();
+        break;
+      case "state":
+        api.last = message;
+        api.states += 1;
+        pushHistory(message);
+        scheduleDraw();
+        break;
+      case "reply": {
+        api.replies.push(message);
+        const sent = pending.get(message.id);
+        pending.delete(message.id);
+        const took = sent ? ` (${(wallMs() - sent.at).toFixed(0)} ms)` : "";
+        showMessage(`${message.cmd}: ${message.message}${took}`, message.ok);
+        addLog(`${new Date().toLocaleTimeString()} ${message.cmd} ${message.ok ? "ok" : "refused"}: ${message.message}`);
+        break;
+      }
+      case "error":
+        showMessage(message.message, false);
+        break;
+      default:
+        break;
+    }
+  }
+
+  // -- controls --------------------------------------------------------------------------
+  function stop() {
+    api.stopPressedAt.push(wallMs());
+    command("halt");
+  }
+  $("stop").addEventListener("pointerdown", (event) => {
+    if (event.button === 0) stop();
+  });
+  $("stop").addEventListener("keydown", (event) => {
+    if (event.key === "Enter") stop();
+  });
+  // Space or Escape anywhere is STOP. A focused button must not also act on that Space
+  // (buttons activate on keyup), so both edges are taken.
+  window.addEventListener(
+    "keydown",
+    (event) => {
+      if (event.key === "Escape" || event.code === "Space" || event.key === " ") {
+        event.preventDefault();
+        event.stopPropagation();
+        if (!event.repeat) stop();
+      }
+    },
+    true,
+  );
+  window.addEventListener(
+    "keyup",
+    (event) => {
+      if (event.code === "Space" || event.key === " ") {
+        event.preventDefault();
+        event.stopPropagation();
+      }
+    },
+    true,
+  );
+  $("resume").addEventListener("click", () => command("resume"));
+  $("reset").addEventListener("click", () => {
+    $("reset-confirm").hidden = false;
+    $("reset-yes").focus();
+  });
+  $("reset-no").addEventListener("click", () => {
+    $("reset-confirm").hidden = true;
+  });
+  $("reset-yes").addEventListener("click", () => {
+    $("reset-confirm").hidden = true;
+    command("reset");
+  });
+  $("gain").addEventListener("input", () => {
+    $("gain-value").textContent = Number($("gain").value).toFixed(2);
+  });
+  $("gain-apply").addEventListener("click", () => command("gain", { value: Number($("gain").value) }));
+  $("session-start").addEventListener("click", () => command("session_start"));
+  $("session-stop").addEventListener("click", () => command("session_stop"));
+
+  function updateButtons() {
+    const enabled = api.connected && api.authorized;
+    for (const id of ["resume", "reset", "reset-yes", "gain-apply", "session-start", "session-stop"]) {
+      $(id).disabled = !enabled;
+    }
+    // STOP stays clickable: without the token the daemon refuses it and the page says so
+    // (and that `teleop halt` works from a terminal).
+  }
+  updateButtons();
+
+  function configure(config) {
+    const gain = $("gain");
+    gain.min = config.gain.min;
+    gain.max = config.gain.max;
+    gain.step = config.gain.step;
+  }
+
+  function showMessage(text, ok) {
+    const el = $("message");
+    el.textContent = text;
+    el.className = ok ? "ok" : "err";
+  }
+
+  function addLog(text) {
+    const li = document.createElement("li");
+    li.textContent = text;
+    const log = $("log");
+    log.prepend(li);
+    while (log.children.length > 30) log.lastChild.remove();
+  }
+
+  function setPill(id, text, kind) {
+    const el = $(id);
+    el.textContent = text;
+    el.title = text;
+    el.className = `pill ${kind || ""}`;
+  }
+
+  function setText(id, text) {
+    const el = $(id);
+    if (el.textContent !== text) el.textContent = text;
+  }
+
+  // -- history for the sparklines ---------------------------------------------------------
+  const history = {};
+  function push(key, value) {
+    const series = history[key] || (history[key] = []);
+    series.push(value === null || value === undefined ? NaN : value);
+    if (series.length > HISTORY) series.shift();
+  }
+  function pushHistory(s) {
+    push("rate", s.tracking.rate_hz);
+    push("loss", s.tracking.loss_pct);
+    push("skew", s.skew_ms_p99);
+    for (const arm of ARMS) {
+      const a = s.arms[arm];
+      push(`age-${arm}`, a.telemetry_age_ms);
+      push(`p50-${arm}`, a.latency_ms_p50);
+      push(`p99-${arm}`, a.latency_ms_p99);
+      push(`jitter-${arm}`, a.jitter_ms_p99);
+    }
+  }
+
+  // -- drawing ---------------------------------------------------------------------------
+  let drawScheduled = false;
+  function scheduleDraw() {
+    if (drawScheduled) return;
+    drawScheduled = true;
+    requestAnimationFrame(draw);
+  }
+
+  function draw() {
+    drawScheduled = false;
+    const s = api.last;
+    if (!s) return;
+    drawSensor(s);
+    for (const arm of ARMS) drawArm(arm, s);
+    drawHeader(s);
+    drawSparks();
+    const lag = wallMs() - s.t;
+    api.lags.push(lag);
+    if (api.lags.length > LAG_KEEP) api.lags.splice(0, api.lags.length - LAG_KEEP);
+    api.renders += 1;
+  }
+
+  function prepare(canvas) {
+    const ratio = window.devicePixelRatio || 1;
+    const w = canvas.clientWidth || canvas.width;
+    const h = canvas.clientHeight || canvas.height;
+    if (canvas.width !== Math.round(w * ratio) || canvas.height !== Math.round(h * ratio)) {
+      canvas.width = Math.round(w * ratio);
+      canvas.height = Math.round(h * ratio);
+    }
+    const ctx = canvas.getContext("2d");
+    ctx.setTransform(ratio, 0, 0, ratio, 0, 0);
+    ctx.clearRect(0, 0, w, h);
+    return { ctx, w, h };
+  }
+
+  // A view maps world (u, v) in [u0, u1] x [v0, v1] onto the canvas, v upwards, equal scale.
+  function view(canvas, u0, u1, v0, v1) {
+    const { ctx, w, h } = prepare(canvas);
+    const pad = 14;
+    const scale = Math.min((w - 2 * pad) / (u1 - u0), (h - 2 * pad) / (v1 - v0));
+    const cu = (u0 + u1) / 2;
+    const cv = (v0 + v1) / 2;
+    const x = (u) => w / 2 + (u - cu) * scale;
+    const y = (v) => h / 2 - (v - cv) * scale;
+    return { ctx, w, h, x, y, scale };
+  }
+
+  function grid(v, step, u0, u1, v0, v1) {
+    const { ctx } = v;
+    ctx.strokeStyle = "#1f252c";
+    ctx.lineWidth = 1;
+    ctx.beginPath();
+    for (let u = Math.ceil(u0 / step) * step; u <= u1; u += step) {
+      ctx.moveTo(v.x(u), v.y(v0));
+      ctx.lineTo(v.x(u), v.y(v1));
+    }
+    for (let q = Math.ceil(v0 / step) * step; q <= v1; q += step) {
+      ctx.moveTo(v.x(u0), v.y(q));
+      ctx.lineTo(v.x(u1), v.y(q));
+    }
+    ctx.stroke();
+  }
+
+  function dot(v, u, q, colour, radius, filled) {
+    const { ctx } = v;
+    ctx.beginPath();
+    ctx.arc(v.x(u), v.y(q), radius, 0, 2 * Math.PI);
+    if (filled) {
+      ctx.fillStyle = colour;
+      ctx.fill();
+    } else {
+      ctx.strokeStyle = colour;
+      ctx.lineWidth = 2;
+      ctx.stroke();
+    }
+  }
+
+  function cross(v, u, q, colour) {
+    const { ctx } = v;
+    const px = v.x(u);
+    const py = v.y(q);
+    ctx.strokeStyle = colour;
+    ctx.lineWidth = 2;
+    ctx.beginPath();
+    ctx.moveTo(px - 5, py - 5);
+    ctx.lineTo(px + 5, py + 5);
+    ctx.moveTo(px + 5, py - 5);
+    ctx.lineTo(px - 5, py + 5);
+    ctx.stroke();
+  }
+
+  function label(v, text, colour) {
+    v.ctx.fillStyle = colour || "#8b949e";
+    v.ctx.font = "11px system-ui, sans-serif";
+    v.ctx.fillText(text, 6, 12);
+  }
+
+  function fmtVec(p, digits, scale) {
+    if (!p) return "–";
+    return p.map((c) => (c === null ? "?" : (c * (scale || 1)).toFixed(digits))).join(", ");
+  }
+
+  function drawSensor(s) {
+    // top: u = x (right), v = -z (away from the operator is up); side: u = z, v = y.
+    const top = view($("sensor-top"), -300, 300, -250, 250);
+    grid(top, 100, -300, 300, -250, 250);
+    label(top, "top");
+    const side = view($("sensor-side"), -250, 250, 0, 500);
+    grid(side, 100, -250, 250, 0, 500);
+    label(side, "side");
+    for (const arm of ARMS) {
+      const palm = s.arms[arm].palm;
+      setText(`palm-${arm}`, palm ? `(${fmtVec(palm, 0)}) mm` : "not in view");
+      if (!palm) continue;
+      const grab = s.arms[arm].grab || 0;
+      dot(top, palm[0], -palm[2], COLOURS[arm], 6 + 4 * grab, true);
+      dot(side, palm[2], palm[1], COLOURS[arm], 6 + 4 * grab, true);
+    }
+  }
+
+  function extent(ws, i) {
+    const lo = Math.min(ws.box_min[i], ws.reach_center[i] - ws.reach_radius);
+    const hi = Math.max(ws.box_max[i], ws.reach_center[i] + ws.reach_radius);
+    return [lo - 0.05, hi + 0.05];
+  }
+
+  function drawWorkspace(v, ws, i, j) {
+    const { ctx } = v;
+    ctx.strokeStyle = "#4b5563";
+    ctx.setLineDash([4, 3]);
+    ctx.lineWidth = 1;
+    ctx.strokeRect(
+      v.x(ws.box_min[i]),
+      v.y(ws.box_max[j]),
+      (ws.box_max[i] - ws.box_min[i]) * v.scale,
+      (ws.box_max[j] - ws.box_min[j]) * v.scale,
+    );
+    ctx.setLineDash([]);
+    ctx.strokeStyle = "#6d4c41";
+    ctx.beginPath();
+    ctx.arc(v.x(ws.reach_center[i]), v.y(ws.reach_center[j]), ws.reach_radius * v.scale, 0, 2 * Math.PI);
+    ctx.stroke();
+    // the base
+    ctx.fillStyle = "#607d8b";
+    ctx.fillRect(v.x(0) - 4, v.y(0) - 4, 8, 8);
+  }
+
+  function drawArm(arm, s) {
+    const a = s.arms[arm];
+    const config = api.config;
+    const badge = $(`badge-${arm}`);
+    if (badge.dataset.state !== a.state) {
+      badge.dataset.state = a.state;
+      badge.textContent = a.state.replace("_", " ");
+    }
+    setText(`cause-${arm}`, a.cause || "");
+    setText(`howto-${arm}`, a.howto || "");
+    if (config) {
+      const ws = config.workspace[arm];
+      const [x0, x1] = extent(ws, 0);
+      const [y0, y1] = extent(ws, 1);
+      const [z0, z1] = extent(ws, 2);
+      const top = view($(`top-${arm}`), x0, x1, y0, y1);
+      drawWorkspace(top, ws, 0, 1);
+      const side = view($(`side-${arm}`), y0, y1, Math.min(z0, 0), z1);
+      drawWorkspace(side, ws, 1, 2);
+      const colour = COLOURS[arm];
+      if (a.raw && a.warnings.length) {
+        cross(top, a.raw[0], a.raw[1], "#ef5350");
+        cross(side, a.raw[1], a.raw[2], "#ef5350");
+      }
+      if (a.target) {
+        dot(top, a.target[0], a.target[1], colour, 7, false);
+        dot(side, a.target[1], a.target[2], colour, 7, false);
+      }
+      if (a.actual) {
+        dot(top, a.actual[0], a.actual[1], colour, 4, true);
+        dot(side, a.actual[1], a.actual[2], colour, 4, true);
+      }
+      label(top, "○ target  ● TCP", colour);
+    }
+    const rows = [
+      ["grip", a.grip || "–"],
+      ["link", a.link ? "up" : "down"],
+      ["target", a.target ? `${fmtVec(a.target, 0, 1000)} mm` : "–"],
+      ["TCP", a.actual ? `${fmtVec(a.actual, 0, 1000)} mm` : "–"],
+      ["latency", a.latency_ms_p50 === null ? "–" : `${a.latency_ms_p50.toFixed(2)} / ${a.latency_ms_p99.toFixed(2)} ms`],
+      ["telemetry", a.telemetry_age_ms === null ? "–" : `${a.telemetry_age_ms.toFixed(0)} ms old`],
+      ["jitter p99", a.jitter_ms_p99 === null ? "–" : `${a.jitter_ms_p99.toFixed(3)} ms`],
+      ["safety", a.safety_mode || "–"],
+    ];
+    const html = rows.map(([k, v]) => `<dt>${k}</dt><dd>${escapeHtml(String(v))}</dd>`).join("");
+    const fig = $(`fig-${arm}`);
+    if (fig.dataset.html !== html) {
+      fig.dataset.html = html;
+      fig.innerHTML = html;
+    }
+    const warn = $(`warn-${arm}`);
+    const wtext = a.warnings.join("\n");
+    if (warn.dataset.text !== wtext) {
+      warn.dataset.text = wtext;
+      warn.replaceChildren(
+        ...a.warnings.map((w) => {
+          const li = document.createElement("li");
+          li.textContent = w;
+          return li;
+        }),
+      );
+    }
+  }
+
+  function escapeHtml(text) {
+    return text.replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
+  }
+
+  function drawHeader(s) {
+    const t = s.tracking;
+    const rate = t.rate_hz === null ? "–" : t.rate_hz.toFixed(0);
+    const loss = t.loss_pct === null ? "–" : t.loss_pct.toFixed(1);
+    setPill("tracking", `tracking ${t.linked ? "" : "DOWN "}${rate} Hz, loss ${loss} %`, t.linked ? "ok" : "bad");
+    const r = s.recording;
+    if (r) {
+      const size = r.bytes === null ? "?" : `${(r.bytes / 1e6).toFixed(1)} MB`;
+      const name = r.path.split("/").pop();
+      setPill("recording", `● ${name} ${size}`, "ok");
+      setText("recording-detail", `${r.path}, ${size}${r.dropped ? `, ${r.dropped} dropped` : ""}`);
+    } else {
+      setPill("recording", "not recording", "off");
+      setText("recording-detail", "not recording");
+    }
+    if (s.gain !== null) setText("gain-now", s.gain.toFixed(2));
+    const lags = api.lags.slice(-300);
+    if (lags.length) {
+      const sorted = [...lags].sort((x, y) => x - y);
+      const p99 = sorted[Math.min(sorted.length - 1, Math.ceil(0.99 * sorted.length) - 1)];
+      setPill("lag", `lag p99 ${p99.toFixed(0)} ms`, p99 <= 50 ? "ok" : "off");
+    }
+    setText("v-rate", rate);
+    setText("v-loss", loss);
+    const fmt = (v, d) => (v === null || v === undefined ? "–" : v.toFixed(d));
+    setText("v-age", ARMS.map((arm) => fmt(s.arms[arm].telemetry_age_ms, 0)).join(" / "));
+    setText(
+      "v-latency",
+      ARMS.map((arm) => `${fmt(s.arms[arm].latency_ms_p50, 2)}/${fmt(s.arms[arm].latency_ms_p99, 2)}`).join("  "),
+    );
+    setText("v-skew", fmt(s.skew_ms_p99, 3));
+    setText("v-jitter", ARMS.map((arm) => fmt(s.arms[arm].jitter_ms_p99, 3)).join(" / "));
+  }
+
+  function spark(id, series) {
+    const canvas = $(id);
+    const { ctx, w, h } = prepare(canvas);
+    let lo = Infinity;
+    let hi = -Infinity;
+    for (const [key] of series) {
+      for (const value of history[key] || []) {
+        if (Number.isFinite(value)) {
+          lo = Math.min(lo, value);
+          hi = Math.max(hi, value);
+        }
+      }
+    }
+    if (!Number.isFinite(lo)) return;
+    lo = Math.min(lo, 0);
+    if (hi - lo < 1e-9) hi = lo + 1;
+    for (const [key, colour] of series) {
+      const values = history[key] || [];
+      ctx.strokeStyle = colour;
+      ctx.lineWidth = 1.5;
+      ctx.beginPath();
+      let pen = false;
+      values.forEach((value, i) => {
+        if (!Number.isFinite(value)) {
+          pen = false;
+          return;
+        }
+        const px = w - (values.length - 1 - i) * (w / HISTORY);
+        const py = h - 3 - ((value - lo) / (hi - lo)) * (h - 6);
+        if (pen) ctx.lineTo(px, py);
+        else ctx.moveTo(px, py);
+        pen = true;
+      });
+      ctx.stroke();
+    }
+    ctx.fillStyle = "#8b949e";
+    ctx.font = "10px system-ui, sans-serif";
+    ctx.fillText(hi.toPrecision(3), 3, 10);
+  }
+
+  function drawSparks() {
+    spark("spark-rate", [["rate", "#9ccc65"]]);
+    spark("spark-loss", [["loss", "#ffb300"]]);
+    spark("spark-age", [["age-left", COLOURS.left], ["age-right", COLOURS.right]]);
+    spark("spark-latency", [
+      ["p50-left", "#1565c0"],
+      ["p99-left", COLOURS.left],
+      ["p50-right", "#bf360c"],
+      ["p99-right", COLOURS.right],
+    ]);
+    spark("spark-skew", [["skew", "#ce93d8"]]);
+    spark("spark-jitter", [["jitter-left", COLOURS.left], ["jitter-right", COLOURS.right]]);
+  }
+
+  // The page's lag, reported to the daemon every 2 s (it keeps the p99s in its stats).
+  setInterval(() => {
+    const recent = api.lags.slice(-120);
+    if (!recent.length) return;
+    const sorted = [...recent].sort((x, y) => x - y);
+    const pick = (q) => sorted[Math.min(sorted.length - 1, Math.max(0, Math.ceil(q * sorted.length) - 1))];
+    send({ type: "lag", p50: pick(0.5), p99: pick(0.99), n: sorted.length });
+  }, 2000);
+
+  connect();
+})();
