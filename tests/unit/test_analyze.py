@@ -14,7 +14,7 @@ import pytest
 from teleop.errors import RecordingError
 from teleop.recorder import Recorder, SessionClock
 from teleop.toolkit.cli import main
-from teleop.toolkit.plots import plots_available
+from teleop.toolkit.plots import PLOT_FILES, plots_available
 from teleop.toolkit.report import Report, analyze, format_report
 from teleop.toolkit.session import load_session
 
@@ -191,11 +191,12 @@ def synth_session(
             )
     for s in range(int(span)):
         rec.record("/stats", {"frames": s * 90, "dropped_frames": 0}, ns(float(s)))
-    rec.record(
-        "/safety",
-        {"at_ns": ns(2.0), "arm": None, "from": "RUN", "to": "FREEZE", "cause": "x"},
-        ns(2.0),
-    )
+    for at, old, new in ((2.0, "RUN", "FREEZE"), (2.05, "FREEZE", "RUN")):
+        rec.record(
+            "/safety",
+            {"at_ns": ns(at), "arm": None, "from": old, "to": new, "cause": "x"},
+            ns(at),
+        )
     stats = rec.close(timeout_s=10.0)
     assert stats.dropped == 0 and stats.error is None
     return Truth(
@@ -251,7 +252,14 @@ def test_inter_arm_lag_and_skew(synthetic: tuple[Path, Truth, Report]) -> None:
     _, truth, report = synthetic
     s = report.synchrony
     assert s.lag_ms == pytest.approx(truth.right_extra_s * 1e3, abs=2.0)
-    assert s.lag_meaningful and s.lag_corr is not None and s.lag_corr > 0.9
+    assert s.lag_meaningful, s.lag_verdict
+    left, right = report.arms["left"].command_lag, report.arms["right"].command_lag
+    assert left.lag_ms == pytest.approx(truth.delay_s * 1e3, abs=1.0)
+    assert right.lag_ms == pytest.approx((truth.delay_s + truth.right_extra_s) * 1e3, abs=1.0)
+    assert left.valid and right.valid
+    # The mirrored TCP trajectories align too (context): same lag, high alignment.
+    assert s.tcp_lag_ms == pytest.approx(truth.right_extra_s * 1e3, abs=2.0)
+    assert s.tcp_alignment is not None and s.tcp_alignment > 0.9
     assert s.common_frames == truth.frames
     assert s.skew_ms.p50 == pytest.approx(truth.skew_ms, abs=1e-6)
     assert s.skew_ms.p99 == pytest.approx(truth.skew_ms, abs=1e-6)
@@ -275,7 +283,8 @@ def test_latency_rates_loss_and_gripper(synthetic: tuple[Path, Truth, Report]) -
     assert g.reliability == 1.0 and g.matched_fraction == 1.0 and g.spurious == 0
     assert g.command_latency_ms.mean == pytest.approx(3.0, abs=0.01)
     assert g.actuation_ms.mean == pytest.approx(400.0, abs=0.01)
-    assert report.safety == {"RUN->FREEZE": 1}
+    assert report.safety == {"RUN->FREEZE": 1, "FREEZE->RUN": 1}
+    assert report.arms["left"].non_run_s == pytest.approx(0.05, abs=1e-6)
     assert report.duration_s == pytest.approx(11.0, abs=1.5)
     assert report.recorder["dropped"] == 0
     assert report.stats_last is not None and "frames" in report.stats_last
@@ -290,7 +299,9 @@ def test_report_renders_as_json_and_text(synthetic: tuple[Path, Truth, Report]) 
     text = format_report(report)
     header = text.splitlines()[3]
     assert header.split() == ["metric", "unit", "left", "right"]
-    assert "response time: mean ± SD" in text and "inter-arm lag" in text
+    assert "response time from frame receipt: mean ± SD" in text and "inter-arm lag" in text
+    assert "thresholds:" in text and "settings safety.min_confidence" not in text
+    assert "grip_min_confidence = 0.500  (daemon default" in text
     assert str(path) in text and "WARNING" not in text
 
 
@@ -380,5 +391,5 @@ def test_plots_are_written(synthetic: tuple[Path, Truth, Report], tmp_path: Path
     out = tmp_path / "plots"
     assert main([str(path), "--plots", str(out), "--no-progress"]) == 0
     names = sorted(p.name for p in out.glob("*.png"))
-    assert names == ["error_map.png", "latency_cdf.png", "response_time_hist.png", "synchrony.png"]
+    assert names == sorted(PLOT_FILES)
     assert all((out / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in names)

@@ -415,10 +415,12 @@ def test_edge_of_range_lag_is_flagged_not_meaningful(tmp_path: Path) -> None:
     }
     s = record_session(tmp_path / "edge.mcap", span_s=span, tcp=tcp).synchrony
     cfg = AnalysisConfig()
-    assert s.lag_ms is not None and s.lag_corr is not None
-    assert abs(s.lag_ms) >= cfg.xcorr_max_lag_s * 1e3 - cfg.xcorr_dt_s * 1e3
-    assert s.lag_corr >= cfg.xcorr_min_corr  # it is the edge, not the alignment, that flags it
-    assert not s.lag_meaningful
+    assert s.tcp_lag_ms is not None and s.tcp_alignment is not None
+    assert abs(s.tcp_lag_ms) >= cfg.xcorr_max_lag_s * 1e3 - cfg.xcorr_dt_s * 1e3
+    assert s.tcp_alignment >= cfg.xcorr_min_corr  # it is the edge, not the alignment, that flags
+    assert not s.tcp_lag_meaningful
+    # Without commands there is no command -> TCP delay, so no inter-arm lag at all.
+    assert s.lag_ms is None and not s.lag_meaningful
 
 
 # ---------------------------------------------------------------------------- settling
@@ -429,6 +431,7 @@ def test_noisy_still_signal_settles_with_the_settle_half_window() -> None:
     where the ±30 ms motion window would see 20 mm/s of apparent motion."""
     cfg = AnalysisConfig()
     assert cfg.settle_half_window_s == pytest.approx(0.1)
+    settle_speed = 60.0 / 3  # the default: the daemon's still-palm speed / 3
     rng = np.random.default_rng(37)
     t = np.arange(0.0, 3.0, 1 / 125)
     pos = np.array([100.0, 350.0, 250.0]) + rng.normal(0.0, 0.5, size=(t.size, 3))
@@ -436,7 +439,7 @@ def test_noisy_still_signal_settles_with_the_settle_half_window() -> None:
     def windows(half: float) -> list[tuple[int, int]]:
         v = m.speed_at(t, pos, t, half_window_s=half, max_gap_s=cfg.max_gap_s)
         with np.errstate(invalid="ignore"):
-            ok = v < cfg.settle_speed_mm_s
+            ok = v < settle_speed
         return m.settled_windows(t, ok, min_duration_s=cfg.settle_min_s)
 
     settled = windows(cfg.settle_half_window_s)
