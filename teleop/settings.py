@@ -38,6 +38,9 @@ class TrackingSettings(_Model):
     backoff_factor: Annotated[float, Field(ge=1.0, le=10.0)] = 2.0
     open_timeout_s: PositiveFloat = 2.0
     max_position_mm: PositiveFloat = 1000.0
+    # The fastest a real palm moves (mm/s): a sample implying more over its device-time step is
+    # a glitch and is dropped (teleop.tracking.FrameValidator). Real recordings peak ~1.7 m/s.
+    max_hand_speed_mm_s: Annotated[float, Field(ge=500, le=20000, allow_inf_nan=False)] = 3000.0
 
     @model_validator(mode="after")
     def _check(self) -> TrackingSettings:

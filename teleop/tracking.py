@@ -29,12 +29,42 @@ Layers, from pure to I/O:
   timestamps must strictly increase (``timestamp``) and ids strictly increase (``id``); after
   ``FrameLimits.resync_frames`` consecutive rejected frames that are consistent among
   themselves it accepts the new sequence (a service clock reset without a reconnect), counted
-  as ``resync``. A palm that jumps absurdly (more than ``max_jump_mm`` *and* faster than
-  ``max_jump_mm / jump_window_s``) relative to the last accepted position of the same hand id
-  is dropped from the frame (counted as ``jump``); the other hand is kept. Since the
-  reference stays at the last accepted position, a real relocation is accepted as soon as the
-  implied speed falls below the limit (at most ~0.1 s for a 600 mm relocation), and a
-  one-frame glitch costs one frame.
+  as ``resync``.
+
+  Glitch rejection by physics: a palm sample is a glitch when, relative to the last accepted
+  sample of the same hand id, it implies a speed above ``FrameLimits.max_hand_speed_mm_s``
+  over the *device*-time step, i.e. ``|p - p_ref| > v_max * (t - t_ref) + position_noise_mm``
+  (the noise term keeps the jitter of two samples a millisecond apart from looking fast;
+  whatever the distance otherwise). A glitch is dropped from the frame (counted as ``jump``);
+  the other hand is kept. The reference is only ever an accepted sample, so a glitch never
+  becomes the reference, and since the allowance grows with the time since that sample the
+  real hand is never locked out: after a glitch it continues near the last accepted position
+  and is accepted at once, after a gap (frames without the hand) as far as it can have moved.
+  A glitch within the limit is indistinguishable from motion and gets through; when a later
+  sample then misses it but continues one of the few accepted samples before it (which
+  predicts it better than it predicted the glitch), the validator goes back to that one, so
+  the real hand is not locked out by a glitch that got through.
+
+  Rejected samples that are consistent among themselves (each within the speed limit of the
+  previous one) form a *candidate* track. A sample within reach of both the accepted track
+  and the candidate goes to the one that predicts it better, each extrapolated at its own
+  velocity (so a glitch that lasts several frames stays rejected although the accepted sample
+  is growing old, and a jitter outlier does not take the real hand with it). When
+  ``FrameLimits.reacquire_frames`` (5) consecutive samples are consistent with the candidate
+  and not with the accepted track, the hand really is there (a relocation: occlusion, a
+  corrected tracking error): the candidate becomes the track (counted ``reacquired``) and
+  that sample is accepted, so the real hand is accepted again within ``reacquire_frames``
+  frames whatever happened. Glitches shorter than that are never accepted (unless the first
+  of them was itself within the speed limit, when it is indistinguishable from motion).
+
+  A re-acquired track must re-anchor the mapping (the arm must not travel to the relocated
+  hand), so from then on its hand is emitted under a **new hand id**, minted from
+  :data:`REACQUIRED_ID_BASE` upwards (never an id the service has used), exactly as the Leap
+  service itself re-numbers a re-acquired hand; :class:`HandAssigner` then reports
+  ``new_id`` and the engine re-engages, as for any new hand. The id is carried by the frame
+  itself, so the signal survives queues that drop frames. Tracks of ids unseen for
+  ``FrameLimits.forget_after_s`` of device time are forgotten (a hand seen again after that
+  starts a new track under its own id).
 
 * :class:`HandAssigner` (pure, stateful) assigns hands to arms by type, with hysteresis
   against left/right type swaps, and flags a hand that is new to its arm (re-anchor).
@@ -53,7 +83,7 @@ import random
 import re
 import time
 from collections.abc import Callable, Iterator, Mapping, MutableMapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Final
 
 import structlog
@@ -69,6 +99,7 @@ __all__ = [
     "DEFAULT_CLIENT_MESSAGES",
     "DEFAULT_URL",
     "MAX_VERSION",
+    "REACQUIRED_ID_BASE",
     "MIN_VERSION",
     "AssignedHand",
     "DeviceEvent",
@@ -91,6 +122,9 @@ MIN_VERSION: Final = 1
 MAX_VERSION: Final = 7
 _INT_MAX: Final = 2**63 - 1
 _BRIDGE_RECEIVE_BUFFER: Final = 32
+REACQUIRED_ID_BASE: Final = 1 << 48
+"""Hand ids the :class:`FrameValidator` gives re-acquired tracks start here (and above every
+id the service has used); the Leap service's own ids are far smaller."""
 
 DEFAULT_CLIENT_MESSAGES: Final[tuple[Mapping[str, object], ...]] = (
     {"background": True},
@@ -129,7 +163,10 @@ class FrameLimits:
     """Plausibility limits for tracking messages (mm, s).
 
     ``unit_norm_min``/``unit_norm_max`` bound the norm of ``palmNormal`` and ``direction``;
-    ``max_jump_mm``/``jump_window_s`` define an absurd palm jump (see :class:`FrameValidator`);
+    ``max_hand_speed_mm_s`` is the fastest a real palm moves (faster implied motion is a
+    glitch), ``position_noise_mm`` the jitter allowed on top of it, ``reacquire_frames`` how
+    many consistent rejected samples re-acquire a relocated hand, ``forget_after_s`` how long
+    (device time) an unseen hand's track is kept (see :class:`FrameValidator`);
     ``resync_frames`` is how many consistent backward frames make the validator accept a new
     sequence. Confidence, grab and pinch strengths must lie in [0, 1].
     """
@@ -139,8 +176,10 @@ class FrameLimits:
     unit_norm_max: float = 1.2
     max_hands: int = 8
     max_message_bytes: int = 65536
-    max_jump_mm: float = 300.0
-    jump_window_s: float = 0.05
+    max_hand_speed_mm_s: float = 3000.0
+    position_noise_mm: float = 2.0
+    reacquire_frames: int = 5
+    forget_after_s: float = 1.0
     resync_frames: int = 12
 
     def __post_init__(self) -> None:
@@ -150,15 +189,25 @@ class FrameLimits:
             raise ValueError("unit norm bounds must satisfy 0 < min <= 1 <= max")
         if self.max_hands < 1 or self.max_message_bytes < 64:
             raise ValueError("max_hands must be >= 1 and max_message_bytes >= 64")
-        if not (self.max_jump_mm > 0 and self.jump_window_s > 0):
-            raise ValueError("max_jump_mm and jump_window_s must be positive")
+        if not (self.max_hand_speed_mm_s > 0 and math.isfinite(self.max_hand_speed_mm_s)):
+            raise ValueError(
+                f"max_hand_speed_mm_s must be a positive finite number, got "
+                f"{self.max_hand_speed_mm_s!r}"
+            )
+        if not (self.position_noise_mm >= 0 and math.isfinite(self.position_noise_mm)):
+            raise ValueError(
+                f"position_noise_mm must be finite and >= 0, got {self.position_noise_mm!r}"
+            )
+        if self.reacquire_frames < 2:
+            raise ValueError(f"reacquire_frames must be >= 2, got {self.reacquire_frames!r}")
+        if not (self.forget_after_s > 0 and math.isfinite(self.forget_after_s)):
+            raise ValueError(f"forget_after_s must be positive, got {self.forget_after_s!r}")
         if self.resync_frames < 1:
             raise ValueError("resync_frames must be >= 1")
 
-    @property
-    def max_jump_speed_mm_s(self) -> float:
-        """The palm speed above which a jump larger than ``max_jump_mm`` is absurd (mm/s)."""
-        return self.max_jump_mm / self.jump_window_s
+    def allowance_mm(self, dt_s: float) -> float:
+        """How far (mm) a real palm can be from a sample ``dt_s`` seconds older."""
+        return self.max_hand_speed_mm_s * dt_s + self.position_noise_mm
 
 
 class _NonFiniteLiteral(Exception):
@@ -378,13 +427,52 @@ def parse_message(
 # --------------------------------------------------------------------------- validator
 
 
+@dataclass(slots=True)
+class _Track:
+    """One hand id's state in the validator: the last accepted sample (device time us, mm) and
+    the velocity into it (mm/s, from the accepted sample before), the few accepted samples
+    before it, the id it is emitted under, when it was last seen, and the candidate track of
+    rejected samples that are consistent among themselves (``cand_n`` of them: the newest and
+    the velocity into it)."""
+
+    t_us: int
+    pos: Vec3
+    out_id: int
+    seen_us: int
+    vel: Vec3 = (0.0, 0.0, 0.0)
+    # The accepted samples before the last one (t_us, position, velocity), oldest first.
+    history: list[tuple[int, Vec3, Vec3]] = field(default_factory=list)
+    cand_t_us: int = 0
+    cand_pos: Vec3 = (0.0, 0.0, 0.0)
+    cand_vel: Vec3 = (0.0, 0.0, 0.0)
+    cand_n: int = 0
+
+
+def _velocity(a: Vec3, b: Vec3, dt_s: float, cap: float) -> Vec3:
+    """(b - a) / dt_s in mm/s, its norm capped at ``cap``."""
+    v = ((b[0] - a[0]) / dt_s, (b[1] - a[1]) / dt_s, (b[2] - a[2]) / dt_s)
+    norm = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    if norm <= cap:
+        return v
+    k = cap / norm
+    return (v[0] * k, v[1] * k, v[2] * k)
+
+
+def _miss(p: Vec3, origin: Vec3, vel: Vec3, dt_s: float) -> float:
+    """Distance (mm) of ``p`` from ``origin`` moved on at ``vel`` for ``dt_s``."""
+    return math.dist(
+        p, (origin[0] + vel[0] * dt_s, origin[1] + vel[1] * dt_s, origin[2] + vel[2] * dt_s)
+    )
+
+
 class FrameValidator:
     """Sequence checks over consecutive frames (pure; time comes from the frames).
 
     ``check`` raises ``FrameError("timestamp")`` when the timestamp does not strictly increase
-    and ``FrameError("id")`` when the id does not strictly increase; it drops hands whose palm
-    jumps absurdly (counted in ``dropped`` as ``jump``). Call :meth:`reset` on every new
-    connection, since a restarted service starts new ids and a new clock.
+    and ``FrameError("id")`` when the id does not strictly increase; it drops palm glitches
+    (counted in ``dropped`` as ``jump``), re-acquires relocated hands under a new id (counted
+    as ``reacquired``), see the module docstring. Call :meth:`reset` on every new connection,
+    since a restarted service starts new ids and a new clock.
     """
 
     def __init__(
@@ -394,20 +482,28 @@ class FrameValidator:
         self.dropped: MutableMapping[str, int] = {} if dropped is None else dropped
         self._last_id: int | None = None
         self._last_ts: int | None = None
-        self._palms: dict[int, tuple[int, Vec3]] = {}
+        self._tracks: dict[int, _Track] = {}
         self._backward_run = 0
         self._backward_last: tuple[int, int] | None = None
+        # Never reset: a minted id must not be reused while a consumer may remember it.
+        self._next_id = REACQUIRED_ID_BASE
 
     def reset(self) -> None:
         """Forget the sequence (new connection or service restart)."""
         self._last_id = None
         self._last_ts = None
-        self._palms.clear()
+        self._tracks.clear()
         self._backward_run = 0
         self._backward_last = None
 
+    def emitted_id(self, hand_id: int) -> int | None:
+        """The id the hand with service id ``hand_id`` is emitted under (None: no track)."""
+        track = self._tracks.get(hand_id)
+        return None if track is None else track.out_id
+
     def check(self, frame: Frame) -> Frame:
-        """Return the frame (possibly without jumping hands) or raise :class:`FrameError`."""
+        """Return the frame (possibly without glitching hands, re-acquired hands under their
+        new ids) or raise :class:`FrameError`."""
         if self._last_ts is not None and self._last_id is not None:
             reason = ""
             if frame.timestamp_us <= self._last_ts:
@@ -423,7 +519,7 @@ class FrameValidator:
                 self.reset()
         self._backward_run = 0
         self._backward_last = None
-        frame = self._drop_jumps(frame)
+        frame = self._check_palms(frame)
         self._last_id = frame.id
         self._last_ts = frame.timestamp_us
         return frame
@@ -438,23 +534,20 @@ class FrameValidator:
         self._backward_last = (frame.id, frame.timestamp_us)
         return self._backward_run >= self.limits.resync_frames
 
-    def _drop_jumps(self, frame: Frame) -> Frame:
-        limits = self.limits
+    def _check_palms(self, frame: Frame) -> Frame:
+        t_us = frame.timestamp_us
         kept: list[Hand] = []
-        seen: dict[int, tuple[int, Vec3]] = {}
+        changed = False
         for hand in frame.hands:
-            ref = self._palms.get(hand.id)
-            if ref is not None:
-                dt_s = (frame.timestamp_us - ref[0]) * 1e-6
-                dist = math.dist(hand.palm_position, ref[1])
-                if dist > limits.max_jump_mm and dist > limits.max_jump_speed_mm_s * dt_s:
-                    _bump(self.dropped, "jump")
-                    seen[hand.id] = ref
-                    continue
-            seen[hand.id] = (frame.timestamp_us, hand.palm_position)
-            kept.append(hand)
-        self._palms = seen
-        if len(kept) == len(frame.hands):
+            if hand.id >= self._next_id:
+                self._next_id = hand.id + 1
+            accepted = self._accept(hand, t_us)
+            if accepted is not hand:
+                changed = True
+            if accepted is not None:
+                kept.append(accepted)
+        self._forget(t_us)
+        if not changed:
             return frame
         return Frame(
             id=frame.id,
@@ -463,6 +556,92 @@ class FrameValidator:
             hands=tuple(kept),
         )
 
+    def _accept(self, hand: Hand, t_us: int) -> Hand | None:
+        """The hand as emitted (its track's id), or None for a glitch; updates the track."""
+        limits = self.limits
+        pos = hand.palm_position
+        track = self._tracks.get(hand.id)
+        if track is None:
+            self._tracks[hand.id] = _Track(t_us, pos, hand.id, t_us)
+            return hand
+        track.seen_us = t_us
+        dt_ref = (t_us - track.t_us) * 1e-6
+        fits_ref = math.dist(pos, track.pos) <= limits.allowance_mm(dt_ref)
+        fits_cand = False
+        if track.cand_n:
+            dt_cand = (t_us - track.cand_t_us) * 1e-6
+            fits_cand = math.dist(pos, track.cand_pos) <= limits.allowance_mm(dt_cand)
+            # Within reach of both: the hypothesis that predicts it better, each moving on at
+            # its own velocity (a glitch lasting several frames stays a glitch as the
+            # reference ages, a jitter outlier does not take the real hand with it).
+            if fits_ref and fits_cand:
+                miss_ref = _miss(pos, track.pos, track.vel, dt_ref)
+                miss_cand = _miss(pos, track.cand_pos, track.cand_vel, dt_cand)
+                fits_ref = miss_ref <= miss_cand
+        vmax = limits.max_hand_speed_mm_s
+        if not fits_ref and not fits_cand:
+            earlier = self._continued(track, pos, t_us)
+            if earlier is not None:
+                # The last accepted samples were a glitch within the limit (so they got
+                # through): this one continues the accepted sample before them. Go back.
+                track.t_us, track.pos, track.vel = track.history[earlier]
+                del track.history[earlier:]
+                dt_ref = (t_us - track.t_us) * 1e-6
+                fits_ref = True
+        if fits_ref:
+            track.history.append((track.t_us, track.pos, track.vel))
+            del track.history[: -(limits.reacquire_frames - 1)]
+            track.vel = _velocity(track.pos, pos, dt_ref, vmax)
+            track.t_us, track.pos, track.cand_n = t_us, pos, 0
+        else:
+            if fits_cand:
+                dt_cand = (t_us - track.cand_t_us) * 1e-6
+                track.cand_vel = _velocity(track.cand_pos, pos, dt_cand, vmax)
+                track.cand_n += 1
+            else:  # a new candidate, presumed to move on as the hand did
+                track.cand_vel, track.cand_n = track.vel, 1
+            track.cand_t_us, track.cand_pos = t_us, pos
+            if track.cand_n < limits.reacquire_frames:
+                _bump(self.dropped, "jump")
+                return None
+            # Consistently elsewhere for reacquire_frames samples: the hand really is there.
+            _bump(self.dropped, "reacquired")
+            track.t_us, track.pos, track.vel = t_us, pos, track.cand_vel
+            track.cand_n = 0
+            track.out_id = self._next_id
+            self._next_id += 1
+        if track.out_id == hand.id:
+            return hand
+        return replace(hand, id=track.out_id)
+
+    def _continued(self, track: _Track, pos: Vec3, t_us: int) -> int | None:
+        """The index in ``track.history`` of the latest earlier accepted sample that ``pos``
+        fits and that, moving on at its velocity, predicts ``pos`` better than the sample
+        accepted right after it (the first of a glitch that got through); None if none."""
+        history = track.history
+        for i in range(len(history) - 1, -1, -1):
+            t_h, p_h, v_h = history[i]
+            dt = (t_us - t_h) * 1e-6
+            if math.dist(pos, p_h) > self.limits.allowance_mm(dt):
+                continue
+            t_n, p_n = (
+                (history[i + 1][0], history[i + 1][1])
+                if i + 1 < len(history)
+                else (
+                    track.t_us,
+                    track.pos,
+                )
+            )
+            if _miss(pos, p_h, v_h, dt) < _miss(p_n, p_h, v_h, (t_n - t_h) * 1e-6):
+                return i
+        return None
+
+    def _forget(self, t_us: int) -> None:
+        horizon_us = t_us - round(self.limits.forget_after_s * 1e6)
+        stale = [hid for hid, track in self._tracks.items() if track.seen_us < horizon_us]
+        for hid in stale:
+            del self._tracks[hid]
+
 
 # --------------------------------------------------------------------------- assignment
 
@@ -470,7 +649,9 @@ class FrameValidator:
 @dataclass(frozen=True, slots=True)
 class AssignedHand:
     """A hand assigned to an arm. ``new_id``: this arm had another hand (or none) before,
-    so the mapping must re-anchor. ``held``: kept on this arm against its reported type
+    so the mapping must re-anchor; that includes a track the :class:`FrameValidator`
+    re-acquired after a relocation, which it emits under a new id (``hand.id >=``
+    :data:`REACQUIRED_ID_BASE`). ``held``: kept on this arm against its reported type
     (type-swap hysteresis)."""
 
     hand: Hand
@@ -609,8 +790,9 @@ class TrackingStats:
     ``frames``: frames delivered to ``on_frame``; ``invalid``: messages dropped, by
     :class:`FrameError` reason (plus ``no_header`` for a first message that is not a header
     and ``oversized`` for messages websockets refused as too big); ``dropped_hands``: hands
-    removed from delivered frames (``duplicate_type``, ``jump``) and validator resyncs
-    (``resync``); ``reconnects``: successful connections after the first.
+    removed from delivered frames (``duplicate_type``, ``jump``: a palm glitch), hands
+    re-acquired under a new id (``reacquired``) and validator resyncs (``resync``);
+    ``reconnects``: successful connections after the first.
     """
 
     messages: int = 0

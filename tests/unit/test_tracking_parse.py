@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from teleop.errors import FrameError
 from teleop.frames import Frame, Hand
 from teleop.tracking import (
+    REACQUIRED_ID_BASE,
     AssignedHand,
     DeviceEvent,
     FrameLimits,
@@ -325,8 +326,8 @@ def test_resync_after_consistent_backward_sequence() -> None:
 
 
 def test_palm_jump_drops_only_that_hand_then_recovers() -> None:
-    """A 400 mm jump in 8 ms drops that hand (counted 'jump'), keeps the other, and a later
-    frame at the new place is accepted once the implied speed is plausible."""
+    """A 400 mm jump in 8 ms drops that hand (counted 'jump') and keeps the other; the real
+    hand, back near its last accepted place, is accepted at once."""
     validator = FrameValidator(LIMITS)
     validator.check(_make(1, 0, (1, "left", (0.0, 200.0, 0.0)), (2, "right", (100.0, 200, 0))))
     jumped = validator.check(
@@ -334,8 +335,27 @@ def test_palm_jump_drops_only_that_hand_then_recovers() -> None:
     )
     assert [h.id for h in jumped.hands] == [2]
     assert validator.dropped == {"jump": 1}
-    later = validator.check(_make(3, 80_000, (1, "left", (400.0, 200.0, 0.0))))
-    assert [h.id for h in later.hands] == [1]
+    back = validator.check(_make(3, 16_000, (1, "left", (1.0, 200.0, 0.0))))
+    assert [h.id for h in back.hands] == [1]
+
+
+def test_a_real_relocation_is_reacquired_under_a_new_id() -> None:
+    """A hand that stays 400 mm away is a relocation: its 5th consistent sample
+    (reacquire_frames) is accepted under a new id (so the engine re-anchors) and the track
+    continues from there under that id."""
+    validator = FrameValidator(LIMITS)
+    validator.check(_make(1, 0, (1, "left", (0.0, 200.0, 0.0))))
+    for k in range(1, LIMITS.reacquire_frames):
+        frame = validator.check(_make(1 + k, 8000 * k, (1, "left", (400.0, 200.0, 0.5 * k))))
+        assert frame.hands == ()
+    k = LIMITS.reacquire_frames
+    frame = validator.check(_make(1 + k, 8000 * k, (1, "left", (400.0, 200.0, 0.5 * k))))
+    (hand,) = frame.hands
+    assert hand.id >= REACQUIRED_ID_BASE and hand.palm_position == (400.0, 200.0, 0.5 * k)
+    assert validator.dropped == {"jump": LIMITS.reacquire_frames - 1, "reacquired": 1}
+    assert validator.emitted_id(1) == hand.id
+    later = validator.check(_make(10, 8000 * (k + 1), (1, "left", (401.0, 200.0, 3.0))))
+    assert [h.id for h in later.hands] == [hand.id]
 
 
 def test_plausible_move_across_a_gap_is_kept() -> None:
