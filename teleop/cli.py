@@ -233,12 +233,102 @@ def cmd_demo(args: argparse.Namespace) -> int:
     )
 
 
-def cmd_operator(args: argparse.Namespace) -> int:
-    import json
+def _ms(seconds: object) -> str:
+    if not isinstance(seconds, int | float) or isinstance(seconds, bool):
+        return "–"
+    return f"{seconds * 1e3:.0f} ms"
 
-    from teleop.control import MAX_SOCKET_PATH_BYTES, default_socket_path, send_command
 
-    path = args.socket
+def _num(value: object, digits: int = 2) -> str:
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        return "–"
+    return f"{value:.{digits}f}"
+
+
+def _table(value: object) -> dict[str, Any]:
+    return value if isinstance(value, dict) else {}
+
+
+def format_status(reply: dict[str, Any], *, socket: str, console: str | None = None) -> str:
+    """`teleop status` for people: state names, causes, how to leave them, ages in ms.
+
+    ``reply`` is the daemon's answer to ``status`` (`Service.status`); missing fields show as
+    "–", so a daemon of another version still gives a readable line. ``console`` is the
+    console's address (with its token when the token file was readable), if known.
+    """
+    from teleop.console.text import SAFETY_MODE_NAMES, how_to_leave
+
+    lines = [f"teleop: {reply.get('state') or '–'}   (daemon on {socket})"]
+    if reply.get("fault"):
+        lines.append(f"  FAULT: {reply['fault']}")
+    if reply.get("protective_stop"):
+        lines.append(f"  protective stop latched: {reply['protective_stop']}")
+    halt = reply.get("halt")
+    if isinstance(halt, dict):
+        lines.append(f"  halt latched: resume by {halt.get('resume_by', '–')}")
+    arms = _table(reply.get("arms"))
+    details = _table(reply.get("arms_detail"))
+    for arm in ("left", "right"):
+        wd = _table(arms.get(arm))
+        detail = _table(details.get(arm))
+        state = str(wd.get("state") or "–")
+        cause = str(wd.get("cause") or "")
+        lines.append(f"  {arm:<6} {state:<16} {cause}")
+        howto = how_to_leave(state, cause, reply) if state != "–" else ""
+        if howto:
+            lines.append(f"  {'':<6} to leave it: {howto}")
+        link = "up" if wd.get("link_up") else "down"
+        mode = wd.get("safety_mode")
+        mode_text = "–" if mode is None else f"{mode} ({SAFETY_MODE_NAMES.get(mode, 'other')})"
+        figures = [
+            f"link {link}",
+            f"safety mode {mode_text}",
+            f"hand seen {_ms(wd.get('hand_age_s'))} ago",
+        ]
+        if wd.get("pinned_s"):
+            figures.append(f"pinned at the boundary {_ms(wd.get('pinned_s'))}")
+        figures.append(f"set-points {detail.get('setpoints', '–')}")
+        figures.append(
+            f"latency p50 {_num(detail.get('latency_ms_p50'))} / "
+            f"p99 {_num(detail.get('latency_ms_p99'))} ms"
+        )
+        lines.append(f"  {'':<6} " + ", ".join(figures))
+        pose = detail.get("tcp_pose")
+        if isinstance(pose, list) and len(pose) >= 3:
+            tcp = ", ".join(f"{v * 1e3:.0f}" for v in pose[:3])
+            lines.append(f"  {'':<6} TCP ({tcp}) mm")
+    tracking = _table(reply.get("tracking"))
+    linked = reply.get("tracking_link")
+    lines.append(
+        f"  tracking: {'linked' if linked else 'DOWN' if linked is not None else '–'}, "
+        f"{reply.get('frames', '–')} frames, {tracking.get('invalid_total', '–')} invalid, "
+        f"{tracking.get('reconnects', '–')} reconnects"
+    )
+    if console:
+        lines.append(f"  console: {console}")
+    return "\n".join(lines)
+
+
+def _console_address(socket: str) -> str | None:
+    """The console's URL from the daemon's token file next to the socket (it is readable by
+    the daemon's user and root only; others are told where it is)."""
+    from pathlib import Path
+
+    from teleop.console.token import read_token_file, token_path
+
+    path = token_path(socket)
+    content = read_token_file(path)
+    if content is not None and isinstance(content.get("url"), str):
+        return str(content["url"])
+    if path.exists():
+        return f"its URL and token are in {path} (readable by the daemon's user)"
+    return None if not Path(socket).exists() else "not running (or disabled)"
+
+
+def _socket_for(args: argparse.Namespace) -> str:
+    from teleop.control import MAX_SOCKET_PATH_BYTES, default_socket_path
+
+    path: str | None = args.socket
     if path is None:
         configured = _control_socket(args.config)
         if len(os.fsencode(configured)) > MAX_SOCKET_PATH_BYTES:
@@ -246,10 +336,54 @@ def cmd_operator(args: argparse.Namespace) -> int:
                 f"control.socket = {configured[:40]!r}...: longer than {MAX_SOCKET_PATH_BYTES} "
                 "bytes, the limit of a Unix socket address"
             )
-        path = configured or default_socket_path()
+        path = configured or str(default_socket_path())
+    return path
+
+
+def cmd_operator(args: argparse.Namespace) -> int:
+    import json
+
+    from teleop.control import send_command
+
+    path = _socket_for(args)
+    if args.command == "status":
+        return _status(args, path)
     reply = send_command(path, args.command)
     print(json.dumps(reply, indent=2))
     return 0 if reply.get("ok") else 1
+
+
+def _status(args: argparse.Namespace, path: str) -> int:
+    """`teleop status [--json] [--watch [S]]`."""
+    import json
+    import time
+
+    from teleop.control import ControlError, send_command
+
+    def once() -> int:
+        reply = send_command(path, "status")
+        if args.json:
+            print(json.dumps(reply, indent=None if args.watch else 2), flush=True)
+        else:
+            print(format_status(reply, socket=path, console=_console_address(path)), flush=True)
+        return 0 if reply.get("ok") else 1
+
+    if args.watch is None:
+        return once()
+    clear = sys.stdout.isatty() and not args.json
+    while True:  # until Ctrl-C (exit 130); a daemon that goes away is waited for
+        if clear:
+            print("\x1b[H\x1b[2J", end="")
+        try:
+            once()
+        except ControlError as exc:
+            if args.json:
+                print(json.dumps({"ok": False, "state": None, "message": str(exc)}), flush=True)
+            else:
+                print(f"teleop: {exc}", flush=True)
+        if not clear and not args.json:
+            print(flush=True)
+        time.sleep(args.watch)
 
 
 def cmd_sim(kind: str, rest: list[str]) -> int:
@@ -467,7 +601,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="FILE", help="write the replayed session to this MCAP file")
 
     for name in ("halt", "resume", "reset", "status"):
-        p = command(name, f"send '{name}' to the running daemon")
+        p = command(
+            name,
+            "show the running daemon's state, causes and figures (human-readable; --json for "
+            "machines)"
+            if name == "status"
+            else f"send '{name}' to the running daemon",
+        )
         p.add_argument(
             "--config",
             metavar="FILE",
@@ -479,8 +619,20 @@ def build_parser() -> argparse.ArgumentParser:
             type=_socket_path,
             metavar="PATH",
             help="control socket path (default: [control] socket of the settings, else "
-            "$XDG_RUNTIME_DIR/teleop.sock, else /tmp/teleop-<uid>.sock)",
+            "teleop.sock in $RUNTIME_DIRECTORY, /run/teleop or $XDG_RUNTIME_DIR, else "
+            "/tmp/teleop-<uid>.sock)",
         )
+        if name == "status":
+            p.add_argument("--json", action="store_true", help="the daemon's answer as JSON")
+            p.add_argument(
+                "--watch",
+                type=_number_in(0.05, MAX_TIMEOUT_S, "seconds"),
+                nargs="?",
+                const=1.0,
+                default=None,
+                metavar="S",
+                help="follow: show it again every S seconds (1 when S is omitted) until Ctrl-C",
+            )
     return parser
 
 

@@ -25,6 +25,7 @@ from collections import deque
 from collections.abc import Iterable, Sequence
 from typing import TYPE_CHECKING, Any
 
+from teleop.console.text import STATE_COLOURS, how_to_leave
 from teleop.frames import ARM_NAMES, ArmName
 from teleop.kinematics import JOINT_LOWER, JOINT_UPPER
 from teleop.watchdog import safety_mode_name
@@ -40,12 +41,6 @@ FIGURES_EVERY_S = 0.1  # latency, skew and jitter percentiles: recomputed at 10 
 QUIET_BUDGET_S = 0.003  # build only when the next frame is at least this far away ...
 QUIET_SETTLE_S = 0.0015  # ... else this long after it arrives (its mapping done by then)
 JOINT_MARGIN_RAD = 0.1  # "near a joint limit" within this of it
-STATE_COLOURS = {
-    "RUN": "#2e7d32",
-    "FREEZE": "#ffb300",
-    "HALT": "#d32f2f",
-    "PROTECTIVE_STOP": "#7f0000",
-}
 
 
 def tail(values: deque[Any], count: int = TAIL) -> list[Any]:
@@ -80,31 +75,6 @@ def _vec(values: Iterable[float] | None, digits: int) -> list[float | None] | No
     if values is None:
         return None
     return [_r(float(v), digits) for v in values]
-
-
-def how_to_leave(state: str, cause: str, status: dict[str, Any]) -> str:
-    """What the operator does to leave ``state`` (one sentence for the badge)."""
-    if state == "RUN":
-        return ""
-    if state == "FREEZE":
-        if "tracking link" in cause:
-            return "Waits for the tracking service; the arm re-anchors when frames return."
-        if "link" in cause or "waiting for" in cause:
-            return "Waits for the arm's controller; it re-anchors once the link is up."
-        if "safety mode" in cause or "mode" in cause:
-            return "Clear the condition on the controller (teach pendant); it resumes by itself."
-        return "Show the hand to the sensor; the arm re-anchors where the hand is now."
-    if state == "HALT":
-        halt = status.get("halt") or {}
-        if halt.get("resume_by") == "operator":
-            return "Press Resume (or `teleop resume`) once the cell is clear."
-        return "Palm-up gesture, or press Resume (`teleop resume`)."
-    if status.get("fault"):
-        return "A fault: the daemon stops; fix the cause and restart it."
-    return (
-        "Clear the cause, wait for both controllers to report normal, press Reset "
-        "(`teleop reset`), then Resume."
-    )
 
 
 def workspace_config(ws: WorkspaceSettings) -> dict[str, Any]:

@@ -5,6 +5,7 @@
 
 (() => {
   const HISTORY = 300; // sparkline points (10 s at 30 Hz)
+  const SPARK_EVERY = 6; // sparklines are redrawn every 6th state (5 Hz)
   const LAG_KEEP = 5000;
   const COLOURS = { left: "#42a5f5", right: "#ff7043" };
   const ARMS = ["left", "right"];
@@ -18,6 +19,9 @@
     states: 0, // state messages received
     renders: 0, // states drawn
     lags: [], // ms between the daemon reading a state and this page drawing it
+    drawMs: [], // how long each draw took
+    waitMs: [], // from a state's arrival to the start of its draw
+    frameMs: [], // between consecutive draws (the browser's own pace, for the tests' margins)
     replies: [],
     stopPressedAt: [], // wall-clock ms of each STOP press
     send: (message) => send(message),
@@ -223,9 +227,9 @@
   }
 
   // -- history for the sparklines ---------------------------------------------------------
-  const history = {};
+  const seriesByKey = {};
   function push(key, value) {
-    const series = history[key] || (history[key] = []);
+    const series = seriesByKey[key] || (seriesByKey[key] = []);
     series.push(value === null || value === undefined ? NaN : value);
     if (series.length > HISTORY) series.shift();
   }
@@ -244,34 +248,59 @@
 
   // -- drawing ---------------------------------------------------------------------------
   let drawScheduled = false;
+  let arrivedAt = 0;
   function scheduleDraw() {
     if (drawScheduled) return;
     drawScheduled = true;
+    arrivedAt = performance.now();
     requestAnimationFrame(draw);
   }
 
+  function keep(list, value) {
+    list.push(value);
+    if (list.length > LAG_KEEP) list.splice(0, list.length - LAG_KEEP);
+  }
+
+  let sparkTurn = 0;
+  let lastDrawAt = 0;
   function draw() {
     drawScheduled = false;
     const s = api.last;
     if (!s) return;
+    const start = performance.now();
+    keep(api.waitMs, start - arrivedAt);
+    if (lastDrawAt) keep(api.frameMs, start - lastDrawAt);
+    lastDrawAt = start;
+    // Canvases first (their sizes are cached: no layout is forced), then the text.
     drawSensor(s);
     for (const arm of ARMS) drawArm(arm, s);
-    drawHeader(s);
-    drawSparks();
-    const lag = wallMs() - s.t;
-    api.lags.push(lag);
-    if (api.lags.length > LAG_KEEP) api.lags.splice(0, api.lags.length - LAG_KEEP);
+    if (sparkTurn++ % SPARK_EVERY === 0) drawSparks();
+    drawText(s);
+    keep(api.drawMs, performance.now() - start);
+    keep(api.lags, wallMs() - s.t);
     api.renders += 1;
   }
 
-  function prepare(canvas) {
-    const ratio = window.devicePixelRatio || 1;
-    const w = canvas.clientWidth || canvas.width;
-    const h = canvas.clientHeight || canvas.height;
-    if (canvas.width !== Math.round(w * ratio) || canvas.height !== Math.round(h * ratio)) {
-      canvas.width = Math.round(w * ratio);
-      canvas.height = Math.round(h * ratio);
+  // Canvas sizes, measured once and again only when the window is resized.
+  const sizes = new Map();
+  function sizeOf(canvas) {
+    let size = sizes.get(canvas);
+    if (!size) {
+      const ratio = window.devicePixelRatio || 1;
+      size = { w: canvas.clientWidth || canvas.width, h: canvas.clientHeight || canvas.height, ratio };
+      canvas.width = Math.round(size.w * ratio);
+      canvas.height = Math.round(size.h * ratio);
+      sizes.set(canvas, size);
     }
+    return size;
+  }
+  window.addEventListener("resize", () => {
+    sizes.clear();
+    backgrounds.clear();
+  });
+
+  function prepare(canvas) {
+    const { w, h, ratio } = sizeOf(canvas);
     const ctx = canvas.getContext("2d");
     ctx.setTransform(ratio, 0, 0, ratio, 0, 0);
     ctx.clearRect(0, 0, w, h);
@@ -279,15 +308,41 @@
   }
 
   // A view maps world (u, v) in [u0, u1] x [v0, v1] onto the canvas, v upwards, equal scale.
-  function view(canvas, u0, u1, v0, v1) {
-    const { ctx, w, h } = prepare(canvas);
+  function mapping(w, h, u0, u1, v0, v1) {
     const pad = 14;
     const scale = Math.min((w - 2 * pad) / (u1 - u0), (h - 2 * pad) / (v1 - v0));
     const cu = (u0 + u1) / 2;
     const cv = (v0 + v1) / 2;
-    const x = (u) => w / 2 + (u - cu) * scale;
-    const y = (v) => h / 2 - (v - cv) * scale;
-    return { ctx, w, h, x, y, scale };
+    return {
+      scale,
+      x: (u) => w / 2 + (u - cu) * scale,
+      y: (v) => h / 2 - (v - cv) * scale,
+    };
+  }
+
+  // What does not move (grids, workspace boxes, reach circles) is painted once per size into
+  // an off-screen canvas and copied in each frame.
+  const backgrounds = new Map();
+  function view(canvas, key, u0, u1, v0, v1, paint) {
+    const { ctx, w, h } = prepare(canvas);
+    const m = mapping(w, h, u0, u1, v0, v1);
+    let bg = backgrounds.get(canvas);
+    if (!bg || bg.key !== key) {
+      const { ratio } = sizeOf(canvas);
+      const layer = document.createElement("canvas");
+      layer.width = canvas.width;
+      layer.height = canvas.height;
+      const lctx = layer.getContext("2d");
+      lctx.setTransform(ratio, 0, 0, ratio, 0, 0);
+      paint(Object.assign({ ctx: lctx, w, h }, m));
+      bg = { key, layer };
+      backgrounds.set(canvas, bg);
+    }
+    ctx.save();
+    ctx.setTransform(1, 0, 0, 1, 0, 0);
+    ctx.drawImage(bg.layer, 0, 0);
+    ctx.restore();
+    return Object.assign({ ctx, w, h }, m);
   }
 
   function grid(v, step, u0, u1, v0, v1) {
@@ -347,15 +402,16 @@
 
   function drawSensor(s) {
     // top: u = x (right), v = -z (away from the operator is up); side: u = z, v = y.
-    const top = view($("sensor-top"), -300, 300, -250, 250);
-    grid(top, 100, -300, 300, -250, 250);
-    label(top, "top");
-    const side = view($("sensor-side"), -250, 250, 0, 500);
-    grid(side, 100, -250, 250, 0, 500);
-    label(side, "side");
+    const top = view($("sensor-top"), "top", -300, 300, -250, 250, (v) => {
+      grid(v, 100, -300, 300, -250, 250);
+      label(v, "top");
+    });
+    const side = view($("sensor-side"), "side", -250, 250, 0, 500, (v) => {
+      grid(v, 100, -250, 250, 0, 500);
+      label(v, "side");
+    });
     for (const arm of ARMS) {
       const palm = s.arms[arm].palm;
-      setText(`palm-${arm}`, palm ? `(${fmtVec(palm, 0)}) mm` : "not in view");
       if (!palm) continue;
       const grab = s.arms[arm].grab || 0;
       dot(top, palm[0], -palm[2], COLOURS[arm], 6 + 4 * grab, true);
@@ -369,7 +425,7 @@
     return [lo - 0.05, hi + 0.05];
   }
 
-  function drawWorkspace(v, ws, i, j) {
+  function drawWorkspace(v, ws, i, j, text, colour) {
     const { ctx } = v;
     ctx.strokeStyle = "#4b5563";
     ctx.setLineDash([4, 3]);
@@ -385,77 +441,97 @@
     ctx.beginPath();
     ctx.arc(v.x(ws.reach_center[i]), v.y(ws.reach_center[j]), ws.reach_radius * v.scale, 0, 2 * Math.PI);
     ctx.stroke();
-    // the base
-    ctx.fillStyle = "#607d8b";
+    ctx.fillStyle = "#607d8b"; // the base
     ctx.fillRect(v.x(0) - 4, v.y(0) - 4, 8, 8);
+    label(v, text, colour);
   }
 
   function drawArm(arm, s) {
     const a = s.arms[arm];
     const config = api.config;
-    const badge = $(`badge-${arm}`);
-    if (badge.dataset.state !== a.state) {
-      badge.dataset.state = a.state;
-      badge.textContent = a.state.replace("_", " ");
+    if (!config) return;
+    const ws = config.workspace[arm];
+    const [x0, x1] = extent(ws, 0);
+    const [y0, y1] = extent(ws, 1);
+    const [z0, z1] = extent(ws, 2);
+    const colour = COLOURS[arm];
+    const top = view($(`top-${arm}`), "ws", x0, x1, y0, y1, (v) =>
+      drawWorkspace(v, ws, 0, 1, "○ target  ● TCP  × clamped", colour),
+    );
+    const side = view($(`side-${arm}`), "ws", y0, y1, Math.min(z0, 0), z1, (v) =>
+      drawWorkspace(v, ws, 1, 2, "side", "#8b949e"),
+    );
+    if (a.raw && a.warnings.length) {
+      cross(top, a.raw[0], a.raw[1], "#ef5350");
+      cross(side, a.raw[1], a.raw[2], "#ef5350");
     }
-    setText(`cause-${arm}`, a.cause || "");
-    setText(`howto-${arm}`, a.howto || "");
-    if (config) {
-      const ws = config.workspace[arm];
-      const [x0, x1] = extent(ws, 0);
-      const [y0, y1] = extent(ws, 1);
-      const [z0, z1] = extent(ws, 2);
-      const top = view($(`top-${arm}`), x0, x1, y0, y1);
-      drawWorkspace(top, ws, 0, 1);
-      const side = view($(`side-${arm}`), y0, y1, Math.min(z0, 0), z1);
-      drawWorkspace(side, ws, 1, 2);
-      const colour = COLOURS[arm];
-      if (a.raw && a.warnings.length) {
-        cross(top, a.raw[0], a.raw[1], "#ef5350");
-        cross(side, a.raw[1], a.raw[2], "#ef5350");
-      }
-      if (a.target) {
-        dot(top, a.target[0], a.target[1], colour, 7, false);
-        dot(side, a.target[1], a.target[2], colour, 7, false);
-      }
-      if (a.actual) {
-        dot(top, a.actual[0], a.actual[1], colour, 4, true);
-        dot(side, a.actual[1], a.actual[2], colour, 4, true);
-      }
-      label(top, "○ target  ● TCP", colour);
+    if (a.target) {
+      dot(top, a.target[0], a.target[1], colour, 7, false);
+      dot(side, a.target[1], a.target[2], colour, 7, false);
     }
-    const rows = [
-      ["grip", a.grip || "–"],
-      ["link", a.link ? "up" : "down"],
-      ["target", a.target ? `${fmtVec(a.target, 0, 1000)} mm` : "–"],
-      ["TCP", a.actual ? `${fmtVec(a.actual, 0, 1000)} mm` : "–"],
-      ["latency", a.latency_ms_p50 === null ? "–" : `${a.latency_ms_p50.toFixed(2)} / ${a.latency_ms_p99.toFixed(2)} ms`],
-      ["telemetry", a.telemetry_age_ms === null ? "–" : `${a.telemetry_age_ms.toFixed(0)} ms old`],
-      ["jitter p99", a.jitter_ms_p99 === null ? "–" : `${a.jitter_ms_p99.toFixed(3)} ms`],
-      ["safety", a.safety_mode || "–"],
-    ];
-    const html = rows.map(([k, v]) => `<dt>${k}</dt><dd>${escapeHtml(String(v))}</dd>`).join("");
-    const fig = $(`fig-${arm}`);
-    if (fig.dataset.html !== html) {
-      fig.dataset.html = html;
-      fig.innerHTML = html;
-    }
-    const warn = $(`warn-${arm}`);
-    const wtext = a.warnings.join("\n");
-    if (warn.dataset.text !== wtext) {
-      warn.dataset.text = wtext;
-      warn.replaceChildren(
-        ...a.warnings.map((w) => {
-          const li = document.createElement("li");
-          li.textContent = w;
-          return li;
-        }),
-      );
+    if (a.actual) {
+      dot(top, a.actual[0], a.actual[1], colour, 4, true);
+      dot(side, a.actual[1], a.actual[2], colour, 4, true);
     }
   }
 
-  function escapeHtml(text) {
-    return text.replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
+  // The per-arm figures: a <dl> built once, its values updated in place.
+  const FIGURES = ["grip", "link", "target", "TCP", "latency", "telemetry", "jitter p99", "safety"];
+  const figureCells = {};
+  for (const arm of ARMS) {
+    const dl = $(`fig-${arm}`);
+    figureCells[arm] = {};
+    for (const name of FIGURES) {
+      const dt = document.createElement("dt");
+      dt.textContent = name;
+      const dd = document.createElement("dd");
+      dd.textContent = "–";
+      dl.append(dt, dd);
+      figureCells[arm][name] = dd;
+    }
+  }
+  function setCell(el, text) {
+    if (el.textContent !== text) el.textContent = text;
+  }
+
+  function drawText(s) {
+    for (const arm of ARMS) {
+      const a = s.arms[arm];
+      const palm = a.palm;
+      setText(`palm-${arm}`, palm ? `(${fmtVec(palm, 0)}) mm` : "not in view");
+      const badge = $(`badge-${arm}`);
+      if (badge.dataset.state !== a.state) {
+        badge.dataset.state = a.state;
+        badge.textContent = a.state.replace("_", " ");
+      }
+      setText(`cause-${arm}`, a.cause || "");
+      setText(`howto-${arm}`, a.howto || "");
+      const cells = figureCells[arm];
+      setCell(cells.grip, a.grip || "–");
+      setCell(cells.link, a.link ? "up" : "down");
+      setCell(cells.target, a.target ? `${fmtVec(a.target, 0, 1000)} mm` : "–");
+      setCell(cells.TCP, a.actual ? `${fmtVec(a.actual, 0, 1000)} mm` : "–");
+      setCell(
+        cells.latency,
+        a.latency_ms_p50 === null ? "–" : `${a.latency_ms_p50.toFixed(2)} / ${a.latency_ms_p99.toFixed(2)} ms`,
+      );
+      setCell(cells.telemetry, a.telemetry_age_ms === null ? "–" : `${a.telemetry_age_ms.toFixed(0)} ms old`);
+      setCell(cells["jitter p99"], a.jitter_ms_p99 === null ? "–" : `${a.jitter_ms_p99.toFixed(3)} ms`);
+      setCell(cells.safety, a.safety_mode || "–");
+      const warn = $(`warn-${arm}`);
+      const wtext = a.warnings.join("\n");
+      if (warn.dataset.text !== wtext) {
+        warn.dataset.text = wtext;
+        warn.replaceChildren(
+          ...a.warnings.map((w) => {
+            const li = document.createElement("li");
+            li.textContent = w;
+            return li;
+          }),
+        );
+      }
+    }
+    drawHeader(s);
   }
 
   function drawHeader(s) {
@@ -474,7 +550,7 @@
       setText("recording-detail", "not recording");
     }
     if (s.gain !== null) setText("gain-now", s.gain.toFixed(2));
-    const lags = api.lags.slice(-300);
+    const lags = sparkTurn % SPARK_EVERY === 1 ? api.lags.slice(-300) : [];
     if (lags.length) {
       const sorted = [...lags].sort((x, y) => x - y);
       const p99 = sorted[Math.min(sorted.length - 1, Math.ceil(0.99 * sorted.length) - 1)];
@@ -498,7 +574,7 @@
     let lo = Infinity;
     let hi = -Infinity;
     for (const [key] of series) {
-      for (const value of history[key] || []) {
+      for (const value of seriesByKey[key] || []) {
         if (Number.isFinite(value)) {
           lo = Math.min(lo, value);
           hi = Math.max(hi, value);
@@ -509,7 +585,7 @@
     lo = Math.min(lo, 0);
     if (hi - lo < 1e-9) hi = lo + 1;
     for (const [key, colour] of series) {
-      const values = history[key] || [];
+      const values = seriesByKey[key] || [];
       ctx.strokeStyle = colour;
       ctx.lineWidth = 1.5;
       ctx.beginPath();
