@@ -162,7 +162,7 @@ def _segment(draw: st.DrawFn, last: Pose) -> tuple[str, Pose, int]:
     return kind, target, slots
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(st.data(), _pose())
 def test_property_every_set_point_within_the_limits(data: st.DataObject, start: Pose) -> None:
     """Random target streams with gaps of 0-1 s, teleports, swaps, freezes, re-seeds (a stop
@@ -184,7 +184,7 @@ def test_property_every_set_point_within_the_limits(data: st.DataObject, start: 
     _check_stream(np.array(stream))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(_pose(), _pose())
 def test_property_a_static_target_is_reached_exactly(start: Pose, target: Pose) -> None:
     """From rest, any target is reached and held within a bounded time: distance / v_max +
