@@ -220,6 +220,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from teleop.service import run_service
 
     configure_logging(settings.logging.level, settings.logging.format)
+    # Once the console listens, the daemon prints its URL with this start's token to stderr
+    # (teleop.console.actions.start_console); the log has the address only.
     return run_service(settings, start_halted=args.start_halted)
 
 

@@ -3,7 +3,8 @@
 It starts the tracking-service simulator and one UR controller simulator per arm as child
 processes on loopback, runs the daemon in this process for ``duration_s`` seconds while the
 simulated operator performs a scripted bimanual session, stops everything in order and prints
-what was measured (and the toolkit's analysis of the recorded session).
+what was measured (and the toolkit's analysis of the recorded session). The operator console
+is up for the whole session: its URL (with the token) is printed when the daemon has started.
 """
 
 from __future__ import annotations
@@ -32,6 +33,10 @@ def _demo_settings(config: str | None, workdir: Path) -> Settings:
     data = base.model_dump(mode="json")
     data["recording"] = {"enabled": True, "directory": str(workdir)}
     data["control"] = {"socket": str(workdir / "control.sock")}
+    if not config:
+        # The built-in setup takes any free port, so a running daemon's console (8765) does
+        # not keep the demo's from starting; the URL printed says which.
+        data["console"] = {**data["console"], "port": 0}
     return Settings.model_validate(data)
 
 
@@ -55,6 +60,8 @@ async def _drive(service: Service, duration_s: float) -> bool:
     started = asyncio.create_task(service.started.wait())
     await asyncio.wait({task, started}, return_when=asyncio.FIRST_COMPLETED)
     started.cancel()
+    # The console's URL with its token is printed by the daemon as it starts
+    # (teleop.console.actions.start_console); the console is up until the session ends.
     t0 = time.monotonic()
     next_report = t0 + 5.0
     while not task.done() and time.monotonic() - t0 < duration_s:

@@ -197,13 +197,12 @@ async def stop_session(service: Service) -> dict[str, Any]:
 # -- start -------------------------------------------------------------------------------
 
 
-def _announce(url: str, token_file: Path | None) -> None:
-    where = f" (also in {token_file}, mode 0600)" if token_file is not None else ""
-    print(
-        f"teleop console: open {url}\n"
-        f"  the link carries this start's control token{where}",
-        file=sys.stderr,
-        flush=True,
+def console_banner(server: ConsoleServer) -> str:
+    """What `teleop run` and `teleop demo` print once the console listens (as Jupyter
+    prints its URL): the address with this start's token, and where the token is kept."""
+    where = f" (also in {server.token_file}, mode 0600)" if server.token_file else ""
+    return (
+        f"teleop console: open {server.url}\n  the link carries this start's control token{where}"
     )
 
 
@@ -241,5 +240,5 @@ async def start_console(service: Service) -> ConsoleServer | None:
         )
         return None
     log.info("console listening", url=server.base_url, token_file=str(server.token_file))
-    _announce(server.url, server.token_file)
+    print(console_banner(server), file=sys.stderr, flush=True)
     return server

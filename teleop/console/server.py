@@ -410,9 +410,7 @@ class ConsoleServer:
         path = request.path.split("?", 1)[0]
         if path == "/ws":
             if "websocket" not in request.headers.get("Upgrade", "").lower():
-                return self._respond(
-                    http.HTTPStatus.UPGRADE_REQUIRED, b"a WebSocket endpoint\n"
-                )
+                return self._respond(http.HTTPStatus.UPGRADE_REQUIRED, b"a WebSocket endpoint\n")
             if len(self._pages) >= self.settings.max_clients:
                 return self._refuse(
                     http.HTTPStatus.SERVICE_UNAVAILABLE,
@@ -438,9 +436,7 @@ class ConsoleServer:
     async def _handle(self, ws: ServerConnection) -> None:
         page = _Page(
             ws,
-            TokenBucket(
-                self.settings.commands_per_s, self.settings.command_burst, self._clock()
-            ),
+            TokenBucket(self.settings.commands_per_s, self.settings.command_burst, self._clock()),
         )
         self._pages.add(page)
         self._has_pages.set()
@@ -540,8 +536,9 @@ class ConsoleServer:
 
         if not page.authorized:
             self.stats.refuse("unauthorized")
-            return reply(False, "refused: controls need the console token (open the URL the "
-                         "daemon printed)")
+            return reply(
+                False, "refused: controls need the console token (open the URL the daemon printed)"
+            )
         if not page.bucket.take(self._clock()):
             self.stats.refuse("command_rate")
             return reply(False, "refused: too many commands; slow down")

@@ -257,9 +257,7 @@ class SnapshotBuilder:
         }
 
     @staticmethod
-    def _warnings(
-        arm: ArmName, data: dict[str, Any], ws: WorkspaceSettings, output: Any
-    ) -> None:
+    def _warnings(arm: ArmName, data: dict[str, Any], ws: WorkspaceSettings, output: Any) -> None:
         warnings: list[str] = data["warnings"]
         mapped = output.targets.get(arm) if output is not None else None
         if mapped is not None and mapped.clamped:

@@ -134,8 +134,9 @@ def test_a_member_of_the_socket_group_may_command_the_daemon(sock_dir: Path) -> 
     assert json.loads(member)["ok"] is True
     assert outsider == "EACCES"
     refused = json.loads(loosened)
-    assert refused["ok"] is False and "neither the daemon's user nor in the socket's group" in (
-        refused["message"]
+    assert (
+        refused["ok"] is False
+        and "neither the daemon's user nor in the socket's group" in (refused["message"])
     )
     assert calls == ["halt"], "only the member's halt reached the daemon"
 

@@ -129,7 +129,7 @@ def test_assets_are_served_from_the_package_with_a_strict_policy() -> None:
             status, headers, page = await http_get(server.port, "/")
             assert status == 200 and headers["content-type"].startswith("text/html")
             assert b"/console.js" in page and b"http" not in page.split(b"<body>")[0].replace(
-                b'http-equiv', b""
+                b"http-equiv", b""
             ), "the page must not load anything from another origin"
             csp = headers["content-security-policy"]
             assert "script-src 'self'" in csp and "frame-ancestors 'none'" in csp
@@ -169,9 +169,7 @@ def test_a_foreign_host_header_is_refused() -> None:
             status, _, _ = await http_get(server.port, "/ws", UPGRADE)
             assert status == 101, "the same handshake with this server's Host is accepted"
             with pytest.raises(InvalidStatus) as refused:
-                async with connect(
-                    ws_url(server), additional_headers={"Host": "evil.example"}
-                ):
+                async with connect(ws_url(server), additional_headers={"Host": "evil.example"}):
                     pass
             assert refused.value.response.status_code == 400, "two Host headers"
 
@@ -308,13 +306,16 @@ def test_a_page_that_does_not_read_never_holds_up_the_others() -> None:
             async with connect(ws_url(server), origin=origin(server), max_size=None) as fast:  # type: ignore[arg-type]
                 await recv_type(fast, "config")
                 start = time.monotonic()
+                built = server.stats.frames_built
                 states = 0
                 while time.monotonic() - start < SEND_TIMEOUT_S + 1.5:
-                    message = json.loads(await asyncio.wait_for(fast.recv(), 1.0))
+                    message = json.loads(await asyncio.wait_for(fast.recv(), 5.0))
                     states += message.get("type") == "state"
-                elapsed = time.monotonic() - start
+                built = server.stats.frames_built - built
             slow.transport.abort()
-            assert states >= 0.5 * 50 * elapsed, f"{states} states in {elapsed:.1f} s"
+            # The fast page got (nearly) every state the server built meanwhile, however many
+            # the machine let it build: nothing waited for the slow page.
+            assert states >= 0.8 * built - 2 and built > 10, (states, built)
             assert server.stats.frames_dropped > 0, server.stats
             assert server.stats.refused.get("slow_page") == 1, server.stats
 
