@@ -15,11 +15,13 @@ Public names (stable; ``teleop.mapping`` and the controller simulator import the
 ``forward_and_jacobian``,
 ``inverse``, ``reachable``, ``within_joint_limits``, ``rotvec_to_matrix``,
 ``matrix_to_rotvec``, ``pose_to_matrix``, ``matrix_to_pose``, ``pose_error``,
-``inverse_all``, ``inverse_near``, ``branch_of``, ``Branch``.
+``inverse_all``, ``inverse_near``, ``inverse_closest``, ``branch_of``, ``Branch``.
 
-Two inverses: ``inverse_all`` / ``inverse_near`` are the closed-form solution of UR-type arms
-(up to 8 solutions, one per shoulder/elbow/wrist branch; ``inverse_near`` keeps the seed's
-branch; about 10 us in plain floats); ``inverse`` iterates damped least squares from a seed
+Two inverses: ``inverse_all`` / ``inverse_near`` / ``inverse_closest`` are the closed-form
+solution of UR-type arms (up to 8 solutions, one per shoulder/elbow/wrist branch;
+``inverse_near`` keeps the seed's branch, ``inverse_closest`` takes the nearest on any; about
+10 us in plain floats; the daemon's reachability check and the controller simulator's servoL
+both use ``inverse_near``); ``inverse`` iterates damped least squares from a seed
 (tens to hundreds of us, on whichever branch the iteration lands).
 
 Home: ``HOME_Q = (-2.1814, -1.6427, 1.8923, -1.8204, -1.5708, -0.6106)`` rad puts the flange
@@ -634,26 +636,48 @@ def inverse_near(
     """
     v = _floats6(pose, "pose")
     seed = _floats6(q_seed, "q_seed")
-    rot = _rotation(v[3], v[4], v[5])
-    p = v[:3]
     ind = _indicators(seed)
     choices = [(1, -1) if abs(x) < _BRANCH_EDGE else ((1,) if x > 0.0 else (-1,)) for x in ind]
+    branches = [(s, e, w) for s in choices[0] for e in choices[1] for w in choices[2]]
+    return _nearest_solution(v, seed, branches)
+
+
+def inverse_closest(
+    pose: Sequence[float] | FloatArray, q_near: Sequence[float] | FloatArray
+) -> Joints | None:
+    """The closed-form solution of ``pose`` nearest ``q_near`` over every branch.
+
+    As :func:`inverse_near` (each joint the equivalent angle closest to ``q_near``'s, within
+    the joint limits; q6 kept at ``q_near``'s at the wrist singularity; reproduces the pose
+    within 1e-7 m / 1e-7 rad), but the branch is free: the least squared joint distance wins,
+    as URScript's ``get_inverse_kin(pose, qnear)`` chooses. Near a singularity that can be
+    another branch a short way off (the arm crosses it continuously); elsewhere it is a jump,
+    which a servoing controller refuses. None when the pose is out of reach (or only outside
+    the joint limits). Raises ValueError on malformed input.
+    """
+    return _nearest_solution(_floats6(pose, "pose"), _floats6(q_near, "q_near"), _ALL_BRANCHES)
+
+
+def _nearest_solution(
+    v: list[float], seed: list[float], branches: Sequence[Branch]
+) -> Joints | None:
+    """The solution of pose ``v`` on one of ``branches`` nearest ``seed`` (see inverse_near)."""
+    rot = _rotation(v[3], v[4], v[5])
+    p = v[:3]
     best: list[float] | None = None
     best_d2 = math.inf
-    for shoulder in choices[0]:
-        for elbow in choices[1]:
-            for wrist in choices[2]:
-                sol = _solve(rot, p, shoulder, elbow, wrist, seed[5])
-                if sol is None:
-                    continue
-                q = _near_within_limits(sol, seed)
-                if q is None:
-                    continue
-                d2 = 0.0
-                for a, s in zip(q, seed, strict=True):
-                    d2 += (a - s) * (a - s)
-                if d2 < best_d2 and _reproduces(q, rot, p):
-                    best, best_d2 = q, d2
+    for shoulder, elbow, wrist in branches:
+        sol = _solve(rot, p, shoulder, elbow, wrist, seed[5])
+        if sol is None:
+            continue
+        q = _near_within_limits(sol, seed)
+        if q is None:
+            continue
+        d2 = 0.0
+        for a, s in zip(q, seed, strict=True):
+            d2 += (a - s) * (a - s)
+        if d2 < best_d2 and _reproduces(q, rot, p):
+            best, best_d2 = q, d2
     if best is None:
         return None
     return (best[0], best[1], best[2], best[3], best[4], best[5])

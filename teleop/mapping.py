@@ -20,11 +20,29 @@ Pipeline of :meth:`ArmMapping.step`, in this order:
    left: ``R_target = dR @ R_anchor``. Per-axis limits: each component of the rotation vector of
    ``dR`` (base x, y, z) is clipped to ``+-orientation_limit_rad``.
 4. **Workspace**: the exact nearest point of box ∩ reach sphere (:meth:`Workspace.clamp`), then,
-   when a ``reachable(pose)`` check (inverse kinematics) is given and fails, the last permissible
-   target is kept instead. Either counts as clamped; ``pinned_since`` is the ``now`` at which the
-   current run of clamped targets began (the watchdog stops the arms when it lasts > 1 s). Only
-   the target is checked by IK, not the limiter's intermediate commands between two checked
-   targets (they lie within a few mm of one; the controller's own joint limits stay in force).
+   when a reachability check (inverse kinematics, :class:`ReachCheck`) is given, the target must
+   be reachable with its orientation on the arm's current configuration branch: when the
+   clamped target is not, the target is the last reachable point of the segment from the last
+   permissible target toward it (a bisection of at most :data:`REACH_BISECTIONS` solves; so it
+   stays on the reach boundary and slides along it). Either cut counts as clamped;
+   ``pinned_since`` is the ``now`` at which the current run of clamped targets began (the
+   watchdog stops the arms when it lasts > 1 s). **Every command is checked too**, after the
+   motion limits: the limiter trails and overshoots its target by up to its stopping distance
+   (v^2 / 2a, a few mm), which near the reach boundary leaves the reachable set even though the
+   target is inside it (the measured incident: a hand raised toward (0.05, 0.314, 0.47) m with
+   the tool down; the command passed the last reachable target by 0.07 mm and the controller's
+   inverse kinematics failed). The arm writer adds its own overshoot: between frames its moving
+   reference carries the newest command on at the commands' velocity for up to one frame
+   interval, and streams set-points up to there (``teleop.servo_limit.MovingReference``). So a
+   command passes only when it solves (:meth:`ReachCheck.probe_command`: from the previous
+   command's solution, without a joint jump) and the position :data:`CARRY_STEPS` of its steps
+   further on (at most ``max_linear_speed *`` :data:`CARRY_MAX_S`) is reachable too; one that
+   does not is shortened to the last passing point of its step (the same bisection; the reach
+   boundary acts as a wall, as the box does in stage 5: the velocity becomes the shortened
+   step, so the acceleration limit may be exceeded there; an approach slows to a stop at the
+   boundary) and counts as clamped. So every emitted pose solves from the previous emitted
+   pose's solution (:meth:`ReachCheck.commit` is given each one), and so does where the writer
+   may carry it.
 5. **Motion limits, last**, relative to the previous commanded pose and ``dt = now - previous
    now``: the velocity is steered toward the target (braking so it can stop within the remaining
    distance), its change limited to ``max_linear_accel * dt`` and its magnitude to
@@ -47,7 +65,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -59,10 +77,14 @@ from teleop.frames import Hand, Pose, Vec3
 
 __all__ = [
     "AXIS_PERMUTATION",
+    "CARRY_MAX_S",
+    "CARRY_STEPS",
     "ArmMapping",
     "MappedTarget",
     "MappingParams",
     "MotionLimits",
+    "REACH_BISECTIONS",
+    "ReachCheck",
     "Workspace",
     "leap_to_robot_axes",
     "matrix_to_rotvec",
@@ -279,6 +301,10 @@ class Workspace:
     All in the arm's base frame, metres. Defaults: the paper's box ``x in [-0.4, 0.4]``,
     ``y in [0.1, 0.7]``, ``z in [0, 0.5]`` and a 0.5 m sphere about the UR3e shoulder
     ``(0, 0, 0.15185)``. Give each arm its own instance to change them.
+
+    The box and the sphere bound positions only: whether the arm reaches a position *with its
+    tool orientation* is decided by the mapping's :class:`ReachCheck` (inverse kinematics);
+    with the tool down the UR3e stops a few mm inside the 0.45 m sphere at the top of the box.
     """
 
     box_min: FloatArray = field(default_factory=lambda: np.array([-0.4, 0.1, 0.0]))
@@ -525,7 +551,137 @@ class MappedTarget:
 
 
 # --------------------------------------------------------------------------------------------
-# The mapping
+# Reachability (joint space)
+
+Solution = tuple[float, ...]
+"""What a :class:`ReachCheck` found for a pose (for inverse kinematics: the joints); opaque
+to the mapping, which only hands it back through :meth:`ReachCheck.commit`."""
+
+REACH_BISECTIONS = 5
+"""Most tests spent bisecting one segment (a target cut, or a command's step); see
+:func:`_bisect`."""
+CARRY_STEPS = 2
+"""How many of its own steps beyond each command the position must stay reachable: the arm
+writer's moving reference (``teleop.servo_limit.MovingReference``) carries the newest target on
+at the targets' velocity for up to one frame interval (one step, two when the writer saw only
+every other target), and streams set-points up to there."""
+CARRY_MAX_S = 0.025
+"""The longest the writer carries a target on (``MovingReference(max_horizon_s=0.025)``): the
+carry checked is at most ``max_linear_speed * CARRY_MAX_S`` (6.25 mm at 0.25 m/s)."""
+_REACH_TOL_M = 2.5e-4
+_REACH_TOL_RAD = 2.5e-3
+"""A bisection stops early once its bracket is this short (position and rotation)."""
+
+
+@runtime_checkable
+class ReachCheck(Protocol):
+    """Joint-space check of one arm's poses against where the arm is (its configuration).
+
+    ``probe(pose)`` solves a target from the committed state without changing it: a
+    solution, or None when the arm cannot reach the pose from there (on its branch).
+    ``probe_command(pose)`` is the same for the next command: also None when the controller
+    would not follow it straight from the committed solution (a joint jump).
+    ``commit(solution)`` is called with the solution of every pose the mapping emits, in order:
+    later probes start from it. :class:`teleop.pipeline.IKReachability` is the closed-form
+    inverse kinematics on the arm's branch. A plain ``pose -> bool`` callable is accepted too
+    (the same test for both probes; nothing committed).
+    """
+
+    def probe(self, pose: Pose) -> Solution | None:
+        """A solution of target ``pose`` from the committed state, or None (no state change)."""
+        ...
+
+    def probe_command(self, pose: Pose) -> Solution | None:
+        """A solution of ``pose`` as the next command, or None (no state change)."""
+        ...
+
+    def commit(self, solution: Solution) -> None:
+        """The pose of ``solution`` (a result of :meth:`probe`) was emitted."""
+        ...
+
+
+class _PredicateReach:
+    """A ``pose -> bool`` callable as a :class:`ReachCheck` (nothing to commit)."""
+
+    def __init__(self, predicate: Callable[[Pose], bool]) -> None:
+        self._predicate = predicate
+
+    def probe(self, pose: Pose) -> Solution | None:
+        return () if self._predicate(pose) else None
+
+    def probe_command(self, pose: Pose) -> Solution | None:
+        return () if self._predicate(pose) else None
+
+    def commit(self, solution: Solution) -> None:
+        pass
+
+
+def _pose(x: Vec3, rv: Vec3) -> Pose:
+    return (x[0], x[1], x[2], rv[0], rv[1], rv[2])
+
+
+def _along(x0: Vec3, r0: Mat, dx: Vec3, w: Vec3, f: float) -> tuple[Vec3, Mat]:
+    """The point ``f`` (0..1) of the way from ``(x0, r0)``: position ``x0 + f dx``, rotation
+    ``exp(f w) r0`` (``w`` the rotation vector of the whole turn, base frame)."""
+    x = (x0[0] + f * dx[0], x0[1] + f * dx[1], x0[2] + f * dx[2])
+    return x, _mul(_rv_to_mat((f * w[0], f * w[1], f * w[2])), r0)
+
+
+def _bisect(
+    test: Callable[[Vec3, Mat, float], Solution | None],
+    x0: Vec3,
+    r0: Mat,
+    dx: Vec3,
+    w: Vec3,
+    *,
+    retreat: bool = False,
+) -> tuple[Vec3, Mat, float, Solution] | None:
+    """The passing point nearest the far end of the segment ``f in (0, 1)`` from ``(x0, r0)``
+    (see :func:`_along`; the start is taken to pass, the far end not), with ``test(x, r, f)``
+    (a solution, or None), at most :data:`REACH_BISECTIONS` tests. On a segment longer than
+    0.25 mm / 2.5 mrad the first test is the point that far from the start, then bisection
+    until the bracket is that short. When that first point fails, nothing further is tested
+    (as when the start is on the boundary and the far end beyond it), unless ``retreat``: then,
+    as on a segment shorter than that, the search goes down from there by halves (for a test
+    that also looks ahead by a multiple of ``f``, which can fail at ``f`` and pass below it).
+    Returns the point, its ``f`` and its solution, or None when none was found."""
+    length = _norm(dx)
+    angle = _norm(w)
+    near = min(
+        _REACH_TOL_M / length if length > 0.0 else math.inf,
+        _REACH_TOL_RAD / angle if angle > 0.0 else math.inf,
+    )
+    tests = REACH_BISECTIONS
+    if near < 1.0:
+        f = near
+        lo, hi = 0.0, 1.0
+        best: tuple[Vec3, Mat, float, Solution] | None = None
+        while tests > 0:
+            tests -= 1
+            x, r = _along(x0, r0, dx, w, f)
+            solution = test(x, r, f)
+            if solution is None:
+                hi = f
+            else:
+                lo = f
+                best = (x, r, f, solution)
+            span = hi - lo
+            if span * length <= _REACH_TOL_M and span * angle <= _REACH_TOL_RAD:
+                break
+            f = 0.5 * (lo + hi)
+        if best is not None or not retreat:
+            return best
+        f = 0.5 * near
+    else:
+        f = 0.5
+    while tests > 0:
+        tests -= 1
+        x, r = _along(x0, r0, dx, w, f)
+        solution = test(x, r, f)
+        if solution is not None:
+            return x, r, f, solution
+        f *= 0.5
+    return None
 
 
 # --------------------------------------------------------------------------------------------
@@ -570,8 +726,8 @@ class ArmMapping:
         params: the configuration.
         similarity: the arm's calibration (overrides ``params.similarity``). Relative mode uses
             its rotation (identity when None); absolute mode needs it.
-        reachable: optional ``pose -> bool`` joint-space check (inverse kinematics) of the
-            clamped target.
+        reachable: optional joint-space check (inverse kinematics) of targets and commands:
+            a :class:`ReachCheck` (probe and commit), or a plain ``pose -> bool`` callable.
 
     Raises:
         CalibrationError: absolute mode without a calibration.
@@ -582,14 +738,20 @@ class ArmMapping:
         params: MappingParams,
         *,
         similarity: Similarity | None = None,
-        reachable: Callable[[Pose], bool] | None = None,
+        reachable: ReachCheck | Callable[[Pose], bool] | None = None,
     ) -> None:
         self.params = params
         sim = similarity if similarity is not None else params.similarity
         if params.mode == "absolute" and sim is None:
             raise CalibrationError("absolute mapping needs a calibration (run the calibration)")
         self.similarity = sim
-        self._reachable = reachable
+        self._reach: ReachCheck | None = (
+            None
+            if reachable is None
+            else reachable
+            if isinstance(reachable, ReachCheck)
+            else _PredicateReach(reachable)
+        )
         m = _mat(sim.base_from_leap_rotation if sim is not None else AXIS_PERMUTATION)
         self._m: Mat = m  # leap axes -> base axes (R @ P)
         self._roll_axis: Vec3 = (m[2], m[5], m[8])  # M @ (0, 0, 1)
@@ -622,7 +784,7 @@ class ArmMapping:
         self._v: Vec3 = _ZERO
         self._w: Vec3 = _ZERO
         self._now: float | None = None
-        self._last_ok: tuple[Vec3, Mat] | None = None
+        self._permitted: tuple[Vec3, Mat] = (_ZERO, _I3)  # the last reachable target
         self._pinned_since: float | None = None
         self._last_pose: Pose | None = None
 
@@ -655,7 +817,7 @@ class ArmMapping:
         self._r_anchor = self._r_cmd = _rv_to_mat((rx, ry, rz))
         self._v = self._w = _ZERO
         self._now = None
-        self._last_ok = None
+        self._permitted = (self._x_anchor, self._r_anchor)
         self._pinned_since = None
         for f in self._filters:
             f.reset()
@@ -700,27 +862,111 @@ class ArmMapping:
         raw = self._position(p)
         r_des = self._orientation(direction, normal) if self._follow else self._r_anchor
         x_ok, clamped = self._workspace.clamp_vec(raw)
-        if self._reachable is not None:
-            rv = _nearest_equivalent(_mat_to_rv(r_des), self._rv_cmd)
-            if self._reachable((x_ok[0], x_ok[1], x_ok[2], rv[0], rv[1], rv[2])):
-                self._last_ok = (x_ok, r_des)
-            else:
+        reach = self._reach
+        if reach is None:
+            limited = self._limit(x_ok, r_des, now)
+            pose = self._emit()
+        else:
+            if not self._permit(reach, x_ok, r_des):
                 clamped = True
-                x_ok, r_des = self._last_ok or (self._x_cmd, self._r_cmd)
+            x_ok, r_des = self._permitted
+            before = (self._x_cmd, self._r_cmd, self._now)
+            limited = self._limit(x_ok, r_des, now)
+            solution, cut = self._reachable_command(reach, before)
+            if cut:
+                clamped = limited = True
+            pose = self._emit()
+            if solution is not None:
+                reach.commit(solution)
         if clamped:
             if self._pinned_since is None:
                 self._pinned_since = now
         else:
             self._pinned_since = None
-        limited = self._limit(x_ok, r_des, now)
         return MappedTarget(
-            pose=self._emit(),
+            pose=pose,
             raw_position=raw,
             clamped=clamped,
             pinned_since=self._pinned_since,
             engaged_anchor=False,
             limited=limited,
         )
+
+    # -- reachability ----------------------------------------------------------------------
+
+    def _permit(self, reach: ReachCheck, x: Vec3, r: Mat) -> bool:
+        """Make the target ``(x, r)`` permissible: True when it is reachable as it is, else
+        False with the last reachable point of the segment from the last permissible target
+        toward it kept instead (the last permissible target itself when the bisection finds
+        nothing nearer). The result is in :attr:`_permitted`."""
+        if reach.probe(_pose(x, _mat_to_rv(r))) is not None:
+            self._permitted = (x, r)
+            return True
+        x0, r0 = self._permitted
+        dx = (x[0] - x0[0], x[1] - x0[1], x[2] - x0[2])
+        w = _mat_to_rv(_mul_t(r, r0))
+
+        def test(xf: Vec3, rf: Mat, _f: float) -> Solution | None:
+            return reach.probe(_pose(xf, _mat_to_rv(rf)))
+
+        best = _bisect(test, x0, r0, dx, w)
+        if best is not None:
+            self._permitted = (best[0], best[1])
+        return False
+
+    def _reachable_command(
+        self, reach: ReachCheck, before: tuple[Vec3, Mat, float | None]
+    ) -> tuple[Solution | None, bool]:
+        """Check the command the limiter just made (from ``before``: the previous command and
+        its ``now``): :meth:`ReachCheck.probe_command` of the pose as it will be emitted, and
+        :meth:`ReachCheck.probe` of the position :data:`CARRY_STEPS` steps further on (at most
+        ``max_linear_speed * CARRY_MAX_S``; same rotation), where the arm writer may carry the
+        stream on (module docstring). Returns
+        the command's solution and False when both pass; otherwise shortens the step to the
+        last point of it that passes (velocity = the shortened step, as at a workspace wall)
+        and returns that point's solution and True. A command equal to the previous one is not
+        solved again (None, False: nothing new to commit); so is the previous command when no
+        point of the step passes (None, True: the arm holds)."""
+        x0, r0, now0 = before
+        x1, r1 = self._x_cmd, self._r_cmd
+        if x1 == x0 and r1 == r0:
+            return None, False
+        dx = (x1[0] - x0[0], x1[1] - x0[1], x1[2] - x0[2])
+        length = _norm(dx)
+        # The carry ahead of a point f of the way: CARRY_STEPS of its steps, at most the speed
+        # limit times the writer's horizon.
+        carry = (
+            min(CARRY_STEPS, self._limits.max_linear_speed * CARRY_MAX_S / length)
+            if (length > 0.0)
+            else 0.0
+        )
+
+        def test(xf: Vec3, rf: Mat, f: float) -> Solution | None:
+            rv = self._emitted_rv(rf)
+            solution = reach.probe_command(_pose(xf, rv))
+            if solution is None or carry == 0.0:
+                return solution
+            g = min(CARRY_STEPS * f, carry)
+            ahead = (xf[0] + g * dx[0], xf[1] + g * dx[1], xf[2] + g * dx[2])
+            return solution if reach.probe(_pose(ahead, rv)) is not None else None
+
+        solution = test(x1, r1, 1.0)
+        if solution is not None:
+            return solution, False
+        w = _mat_to_rv(_mul_t(r1, r0))
+        best = _bisect(test, x0, r0, dx, w, retreat=True)
+        x, r, f, solution = best if best is not None else (x0, r0, 0.0, None)
+        assert self._now is not None and now0 is not None  # the limiter moved: both steps had one
+        dt = min(self._now - now0, self._limits.max_step_s)
+        inv = 1.0 / dt
+        self._x_cmd, self._r_cmd = x, r
+        self._v = ((x[0] - x0[0]) * inv, (x[1] - x0[1]) * inv, (x[2] - x0[2]) * inv)
+        self._w = (f * w[0] * inv, f * w[1] * inv, f * w[2] * inv)
+        return solution, True
+
+    def _emitted_rv(self, r: Mat) -> Vec3:
+        """The rotation vector :meth:`_emit` would give ``r`` now (without emitting)."""
+        return _nearest_equivalent(_mat_to_rv(r), self._rv_cmd)
 
     # -- stages ----------------------------------------------------------------------------
 
@@ -736,6 +982,11 @@ class ArmMapping:
             self._ry_anchor = _palm_roll_yaw(direction, normal)
         self._now = now
         self._last_pose = self._engage_pose
+        if self._reach is not None:
+            # Where the arm is: its solution is where the checks of what follows start from.
+            solution = self._reach.probe(self._engage_pose)
+            if solution is not None:
+                self._reach.commit(solution)
         return MappedTarget(
             pose=self._engage_pose,
             raw_position=self._position(p),

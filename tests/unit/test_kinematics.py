@@ -268,6 +268,42 @@ def test_inverse_near_refuses_a_pose_reachable_only_on_another_branch() -> None:
     assert kin.inverse_near(pose, solutions[0]) == pytest.approx(solutions[0], abs=1e-9)
 
 
+def test_inverse_closest_is_inverse_near_on_the_seed_branch_and_free_across() -> None:
+    """Where the seed's branch has a solution well away from any singularity, the closest
+    over all branches is that one; a pose reachable only on another branch gets that branch's
+    solution (inverse_near refuses it); out of reach and bad input as inverse_near."""
+    for pose in _workspace_poses(200, seed=11):
+        near = kin.inverse_near(pose, kin.HOME_Q)
+        closest = kin.inverse_closest(pose, kin.HOME_Q)
+        if near is not None:
+            assert closest is not None
+            assert _reproduces(closest, pose)
+            if _away_from_singularities(near):
+                assert closest == pytest.approx(near, abs=1e-12)
+    other = (0.2514, 0.2306, 0.372, 2.6033, -0.5041, -0.6388)
+    assert kin.inverse_near(other, kin.HOME_Q) is None
+    jumped = kin.inverse_closest(other, kin.HOME_Q)
+    assert jumped is not None and _reproduces(jumped, other)
+    assert kin.branch_of(jumped) != kin.branch_of(kin.HOME_Q)
+    assert kin.inverse_closest((0.7, 0.0, kin.DH_D[0], math.pi, 0.0, 0.0), kin.HOME_Q) is None
+    with pytest.raises(ValueError, match="q_near"):
+        kin.inverse_closest(kin.HOME_POSE, (0.0,) * 5)
+
+
+def test_inverse_closest_crosses_the_wrist_singularity_continuously() -> None:
+    """Just past the wrist singularity (q5 from -0.01 to +0.01 rad) the seed's branch has no
+    solution (inverse_near refuses the pose: the daemon never sends it), but the other wrist
+    branch has one next to the seed, which inverse_closest takes (what the controller
+    simulator then tracks)."""
+    q = (0.4, -1.2, 1.5, -1.9, -0.01, 0.7)
+    crossed = (0.4, -1.2, 1.5, -1.9, 0.01, 0.7)
+    pose = kin.forward(crossed)
+    assert kin.inverse_near(pose, q) is None
+    closest = kin.inverse_closest(pose, q)
+    assert closest is not None and _reproduces(closest, pose)
+    assert closest == pytest.approx(crossed, abs=1e-9)
+
+
 def test_inverse_near_respects_joint_limits_without_unwinding() -> None:
     """Each joint is taken nearest the seed's angle; if that is past a limit the pose is
     refused rather than wrapped a turn back (the arm cannot unwind under servoL)."""

@@ -14,6 +14,7 @@ from teleop.errors import CalibrationError
 from teleop.frames import Hand, Pose
 from teleop.mapping import (
     AXIS_PERMUTATION,
+    CARRY_STEPS,
     ArmMapping,
     MappedTarget,
     MappingParams,
@@ -386,9 +387,11 @@ def test_clamped_target_and_pinned_since() -> None:
     assert not r.clamped and r.pinned_since is None
 
 
-def test_unreachable_target_keeps_the_last_permissible_one() -> None:
-    """When the IK check refuses a target, the last permissible target is kept and it counts
-    as clamped."""
+def test_unreachable_target_is_cut_to_the_last_reachable_point_toward_it() -> None:
+    """When the IK check refuses a target, the target is the last reachable point of the
+    segment from the last permissible target toward it (bisected), and it counts as clamped;
+    held beyond the wall, the commands close in on it (to 0.25 mm) without passing it, the
+    clamp timer keeps running, and it clears once the hand is back inside."""
 
     def reachable(pose: Pose) -> bool:
         return pose[1] <= 0.33
@@ -396,12 +399,150 @@ def test_unreachable_target_keeps_the_last_permissible_one() -> None:
     m = ArmMapping(fast_params(gain=1.0), reachable=reachable)
     m.engage(HOME)
     m.step(hand((0.0, 200.0, 0.0)), 0.0, 0.0)
-    ok = m.step(hand((-20.0, 200.0, 0.0)), DT, DT)  # y = 0.32: fine
-    assert ok is not None and not ok.clamped
-    bad = m.step(hand((-60.0, 200.0, 0.0)), 2 * DT, 2 * DT)  # y = 0.36: refused
+    t = 0.0
+    for i in range(1, 21):  # to y = 0.32 in 1 mm steps: fine
+        t += DT
+        ok = m.step(hand((-float(i), 200.0, 0.0)), t, t)
+        assert ok is not None and not ok.clamped
+    assert ok is not None and ok.pose[1] == pytest.approx(0.32)
+    t += DT
+    bad = m.step(hand((-60.0, 200.0, 0.0)), t, t)  # y = 0.36: refused
     assert bad is not None
-    assert bad.clamped and bad.pinned_since == pytest.approx(2 * DT)
-    assert bad.pose[1] == pytest.approx(0.32)
+    assert bad.clamped and bad.pinned_since == pytest.approx(t)
+    assert 0.32 < bad.pose[1] <= 0.33
+    ys = [bad.pose[1]]
+    for _ in range(30):
+        t += DT
+        again = m.step(hand((-60.0, 200.0, 0.0)), t, t)
+        assert again is not None and again.clamped
+        assert again.pinned_since == bad.pinned_since
+        ys.append(again.pose[1])
+    assert ys == sorted(ys) and 0.33 - 2.5e-4 <= ys[-1] <= 0.33
+    for i in range(40):  # back to y = 0.32
+        t += DT
+        back = m.step(hand((-max(20.0, 59.0 - i), 200.0, 0.0)), t, t)
+        assert back is not None
+    assert back is not None and not back.clamped and back.pose[1] == pytest.approx(0.32)
+
+
+def test_a_step_through_an_unreachable_region_is_cut_at_its_edge() -> None:
+    """The target is reachable but the straight way to it is not (a slab 0.33 < y < 0.34 that
+    no pose may enter): the commands stop at the slab's edge, count as clamped there, and never
+    step further than the speed limit allows."""
+
+    def reachable(pose: Pose) -> bool:
+        return not 0.33 < pose[1] < 0.34
+
+    m = ArmMapping(MappingParams(filter_kind="none", gain=1.0), reachable=reachable)
+    m.engage(HOME)
+    out = run(m, [hand((0.0, 200.0, 0.0))] + [hand((-60.0, 200.0, 0.0))] * 80)  # y = 0.36
+    ys = [o.pose[1] for o in out]
+    assert all(not 0.33 < y < 0.34 for y in ys)
+    assert max(ys) == pytest.approx(0.33, abs=3e-4)
+    assert not out[5].clamped  # on its way there
+    assert out[-1].clamped and out[-1].limited
+    x = np.array([o.pose[:3] for o in out])
+    steps = np.linalg.norm(np.diff(x, axis=0), axis=1)
+    assert steps.max() <= m.params.limits.max_linear_speed * DT + 1e-12
+
+
+def test_a_target_just_inside_the_reach_is_reached_without_a_lasting_clamp() -> None:
+    """A hand held still 0.1 mm inside the reach (a wall y <= 0.33): the commands slow down
+    at the wall (where the writer's carry, two steps further on, would pass it), reach the
+    target exactly and stop counting as clamped after a few frames, so the clamp timer never
+    runs anywhere near its 1 s."""
+
+    def reachable(pose: Pose) -> bool:
+        return pose[1] <= 0.33
+
+    m = ArmMapping(MappingParams(filter_kind="none", gain=1.0), reachable=reachable)
+    m.engage(HOME)
+    out = run(m, [hand((0.0, 200.0, 0.0))] + [hand((-29.9, 200.0, 0.0))] * 120)  # y = 0.3299
+    assert out[-1].pose[1] == pytest.approx(0.3299, abs=1e-9)
+    assert not any(o.clamped for o in out[-60:])
+    longest = run_length = 0
+    for o in out:
+        run_length = run_length + 1 if o.clamped else 0
+        longest = max(longest, run_length)
+    assert longest < 30
+    ys = [o.pose[1] for o in out]
+    steps = np.diff(ys)
+    assert all(y + CARRY_STEPS * s <= 0.33 for y, s in zip(ys[1:], steps, strict=True))
+
+
+class RecordingReach:
+    """A ReachCheck that refuses y > 0.33 and records what it is asked and told."""
+
+    def __init__(self) -> None:
+        self.probed: list[Pose] = []
+        self.committed: list[Pose] = []
+
+    def probe(self, pose: Pose) -> tuple[float, ...] | None:
+        self.probed.append(pose)
+        return pose if pose[1] <= 0.33 else None
+
+    def probe_command(self, pose: Pose) -> tuple[float, ...] | None:
+        return self.probe(pose)
+
+    def commit(self, solution: tuple[float, ...]) -> None:
+        x, y, z, rx, ry, rz = solution
+        self.committed.append((x, y, z, rx, ry, rz))
+
+
+def test_every_emitted_pose_is_probed_and_committed() -> None:
+    """A ReachCheck is committed the solution of each emitted pose that differs from the one
+    before, exactly that pose (its rotation vector as emitted), so its next probes start from
+    where the arm was sent; a repeated command is not solved again."""
+    reach = RecordingReach()
+    m = ArmMapping(MappingParams(filter_kind="none", gain=1.0), reachable=reach)
+    m.engage(HOME)
+    hands = [hand((0.0, 200.0, 0.0))] + [hand((-60.0, 200.0, 10.0))] * 60
+    out = run(m, hands)
+    assert reach.committed[0] == HOME  # the engage pose
+    emitted = [o.pose for o in out]
+    distinct = [emitted[0]] + [b for a, b in zip(emitted, emitted[1:], strict=False) if a != b]
+    assert reach.committed == distinct
+    assert all(p[1] <= 0.33 for p in emitted)
+    assert out[-1].clamped
+
+
+def test_a_hand_raised_to_the_top_of_the_workspace_never_commands_a_pose_out_of_reach() -> None:
+    """The incident (issue 11): default settings, tool down, the hand raised slowly (50 mm/s)
+    and 9 mm aside, so the target rises through (0.05, 0.3135, z) into the top of the reach
+    sphere, where the arm cannot reach with the tool down. Every command must solve from the
+    previous one's joints (as the controller solves servoL), and the arm must end within
+    0.5 mm of where it stops reaching on that vertical.
+
+    Before the fix the limiter, still moving up at 0.075 m/s, passed the last reachable target
+    (z = 0.46848) by 0.07 mm: the command (0.0500, 0.3135, 0.46855) has no solution, and the
+    controller simulator stopped the program ("servoL: inverse kinematics failed")."""
+    from teleop import kinematics as kin
+    from teleop.pipeline import IKReachability, mapping_params
+    from teleop.settings import Settings
+
+    m = ArmMapping(mapping_params(Settings(), "left"), reachable=IKReachability())
+    m.engage(kin.HOME_POSE)
+    q = kin.HOME_Q
+    last: MappedTarget | None = None
+    for i in range(600):
+        t = i / 120.0
+        palm = (-100.0 - 9.0 * min(1.0, t), 200.0 + min(50.0 * t, 250.0), 0.0)
+        last = m.step(hand(palm), t, t)
+        assert last is not None
+        solved = kin.inverse_near(last.pose, q)
+        assert solved is not None, f"frame {i}: {last.pose} is out of reach"
+        q = solved
+    assert last is not None and last.clamped
+    x, y, z = last.pose[:3]
+    lo, hi = z, z + 0.01
+    assert kin.inverse_near((x, y, hi, *last.pose[3:]), q) is None
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if kin.inverse_near((x, y, mid, *last.pose[3:]), q) is None:
+            hi = mid
+        else:
+            lo = mid
+    assert 0.0 <= lo - z < 5e-4, (z, lo)
 
 
 # -- motion limits ---------------------------------------------------------------------------

@@ -86,18 +86,28 @@ def test_rejects_a_target_reachable_only_on_another_branch() -> None:
     assert IKReachability(seed=other)(pose)
 
 
-def test_reuses_a_verified_target_within_15_mm_when_asked() -> None:
-    """With the shortcut on (15 mm / 0.1 rad), nothing is solved that close to the last
-    verified target; further away it is."""
-    check = IKReachability(reuse_m=0.015, reuse_rad=0.1)
-    assert check(kin.HOME_POSE)
-    q_home = check.joints
-    assert check(_home_shifted(dx=0.01))
-    assert check.joints == q_home
-    further = _home_shifted(dx=0.02)
-    assert check(further)
-    assert check.joints != q_home
-    assert kin.forward(check.joints)[:3] == pytest.approx(further[:3], abs=1e-9)
+def test_probe_leaves_the_state_and_commit_moves_it() -> None:
+    """``probe`` solves from the committed joints without changing them, also when the pose is
+    refused; ``commit`` makes a probed solution the seed; a solution of the wrong length is
+    refused with ValueError."""
+    check = IKReachability()
+    shifted = _home_shifted(dx=0.02)
+    q = check.probe(shifted)
+    assert q is not None and check.joints == kin.HOME_Q
+    far: Pose = (0.7, 0.0, kin.DH_D[0], math.pi, 0.0, 0.0)
+    assert check.probe(far) is None and check.joints == kin.HOME_Q
+    check.commit(q)
+    assert check.joints == q
+    assert kin.forward(check.joints)[:3] == pytest.approx(shifted[:3], abs=1e-9)
+    with pytest.raises(ValueError, match="6 angles"):
+        check.commit((0.0,) * 5)
+
+
+def test_it_is_a_reach_check_for_the_mapping() -> None:
+    """The mapping takes it as a ReachCheck (probe + commit), not as a plain predicate."""
+    from teleop.mapping import ReachCheck
+
+    assert isinstance(IKReachability(), ReachCheck)
 
 
 def test_a_path_out_of_reach_is_cut_where_the_arm_stops_reaching() -> None:

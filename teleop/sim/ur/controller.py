@@ -14,7 +14,8 @@ while the program plays and is not blocked in a command:
   holds the loop until the motion ends; then ``output_int_register_0`` = 2 (done).
 
 Motion model: joint positions ``q`` integrate each cycle. Servo commands are converted to a
-joint target (servoL via inverse kinematics seeded with the previous target) and tracked by a
+joint target (servoL via the closed-form inverse kinematics on the previous target's branch,
+:func:`servo_inverse`, as the daemon's reachability check solves it) and tracked by a
 first-order lag with time constant ``lookahead_time * sqrt(300 / gain)`` (+ one cycle),
 clamped by the UR3e joint speed limits. Moves follow trapezoidal profiles. Stops decelerate.
 """
@@ -70,6 +71,28 @@ ROTATION_SPEED = math.pi / 2  # rad/s, the orientation part of moveL
 ROTATION_ACCEL = math.pi  # rad/s^2
 
 EventSink = Callable[[str, dict[str, object]], None]
+
+
+def servo_inverse(pose: list[float], seed: list[float]) -> kin.Joints | None:
+    """The joints a servoL set-point is tracked with, from the previous set-point's (``seed``).
+
+    The same closed form as the daemon's reachability check (``teleop.pipeline.IKReachability``
+    seeds :func:`~teleop.kinematics.inverse_near` with the joints of the pose it last sent):
+    the solution on the seed's branch nearest it, within the joint limits and exact at the edge
+    of reach. So a set-point the daemon accepted is tracked with exactly the joints the daemon
+    found, and one it refused is not quietly accepted within an iterative solver's tolerance
+    beyond reach (the damped least squares used before took up to 1e-5 m past the stretched
+    arm, and near it could settle on the other elbow branch). Only when the seed's branch has
+    no solution, the nearest on any branch (:func:`~teleop.kinematics.inverse_closest`, as
+    URScript's ``get_inverse_kin(pose, qnear)``): across a singularity that is a short way
+    off; anything else is a jump, which the caller refuses with a protective stop
+    (``MAX_SERVO_STEP_RAD``). None when the pose is out of reach. Moves (moveL, moveJ_IK) keep
+    the damped least squares: the daemon does not command them.
+    """
+    solution = kin.inverse_near(pose, seed)
+    if solution is None:
+        solution = kin.inverse_closest(pose, seed)
+    return solution
 
 
 def _trapezoid_duration(distance: float, speed: float, accel: float) -> float:
@@ -390,7 +413,7 @@ class Controller:
             if cmd == 24:
                 pose = self._in_vector(0)
                 seed = st.target_q if st.mode == "servo" else st.q
-                solution = kin.inverse(pose, seed)
+                solution = servo_inverse(pose.tolist(), seed.tolist())
                 if solution is None:
                     self._warn_ik(pose)
                     self.stop_program("servoL: inverse kinematics failed")
