@@ -241,10 +241,10 @@ def resample(
     q = np.asarray(query, dtype=np.float64).ravel()
     v = np.asarray(values, dtype=np.float64)
     flat = v.ndim == 1
-    vv = v.reshape(tt.size, -1)
     if tt.size == 0:
-        shape = (q.size,) if flat else (q.size, vv.shape[1])
+        shape = (q.size,) if flat else (q.size, *v.shape[1:])
         return np.full(shape, np.nan), np.zeros(q.size, dtype=bool)
+    vv = v.reshape(tt.size, -1)
     out = np.stack([np.interp(q, tt, vv[:, k]) for k in range(vv.shape[1])], axis=1)
     valid = ~_gap_mask(tt, q, max_gap_s)
     return (out[:, 0] if flat else out), valid

@@ -348,10 +348,10 @@ def _synchrony(report: Report, out: Path) -> Path:
         threshold = float(report.thresholds["tcp_alignment_min"]["value"])
         ax_tcp.axhline(threshold, color="tab:red", ls=":", lw=1.2, label=f"threshold {threshold:g}")
         tcp_txt = "-" if s.tcp_lag_ms is None else f"{s.tcp_lag_ms:+.1f} ms"
-        tcp_verdict = "meaningful" if s.tcp_lag_meaningful else "NOT MEANINGFUL"
+        tcp_verdict = "above threshold" if s.tcp_alignment_ok else "BELOW THRESHOLD"
         ax_tcp.set_title(
             f"context: TCP-to-TCP lag {tcp_txt}, alignment {s.tcp_alignment or 0:.2f}: "
-            f"{tcp_verdict}\n(includes each hand's own tracking wobble)",
+            f"{tcp_verdict}\n(not the inter-arm lag: includes each hand's own tracking wobble)",
             fontsize=9,
         )
         ax_tcp.set_xlabel("lag of the right TCP behind the left (ms)")

@@ -207,7 +207,7 @@ class SynchronyReport:
     lag_verdict: str
     tcp_lag_ms: float | None  # context: the lag that best aligns the two TCP trajectories
     tcp_alignment: float | None
-    tcp_lag_meaningful: bool
+    tcp_alignment_ok: bool  # alignment >= its threshold and peak inside the range (context)
 
 
 @dataclass
@@ -411,6 +411,7 @@ class _DeviceClock:
     fits: list[ClockFit]
     starts_rx: F64  # first receipt (s) of each fitted segment
     report: ClockReport
+    delay_ms: F64 = field(default_factory=lambda: np.empty(0))  # per frame (NaN: unmapped)
 
 
 def _device_clock(session: Session, clock: _Clock) -> _DeviceClock:
@@ -422,23 +423,23 @@ def _device_clock(session: Session, clock: _Clock) -> _DeviceClock:
     ts = fr.timestamp_us.astype(np.float64) / 1e6
     fits: list[ClockFit] = []
     starts: list[float] = []
-    delays: list[F64] = []
+    delays = np.full(rx.size, np.nan)
     for a, b in m.clock_segments(ts, rx):
         fit = m.fit_clock(ts[a:b], rx[a:b])
         if fit is None:
             continue
         fits.append(fit)
         starts.append(float(rx[a]))
-        delays.append((rx[a:b] - fit.to_host(ts[a:b])) * 1e3)
+        delays[a:b] = (rx[a:b] - fit.to_host(ts[a:b])) * 1e3
     if not fits:
         return empty
     report = ClockReport(
         source="device timestamps on the host clock",
         segments=len(fits),
         drift_ppm=fits[0].drift_ppm,
-        delay_ms=describe(np.concatenate(delays)),
+        delay_ms=describe(delays),
     )
-    return _DeviceClock(fits, np.asarray(starts), report)
+    return _DeviceClock(fits, np.asarray(starts), report, delays)
 
 
 def _capture_times(dev: _DeviceClock, hand: HandTrack, clock: _Clock) -> F64 | None:
@@ -861,6 +862,9 @@ def _arm(
                 )
             )
         for key, what, t_ref, ref_mm, gap in refs:
+            if t_ref.size < 2:
+                dynamic[key] = DynamicError(what, None, Stats(n=0), Stats(n=0))
+                continue
             if key == "command":
                 lag_s = None if command_lag.lag_ms is None else command_lag.lag_ms / 1e3
             else:
@@ -908,9 +912,8 @@ def _arm(
             error_mm=err,
             settled_windows_s=[(float(tt[a]), float(tt[b - 1])) for a, b in windows],
         )
-    else:
-        for key in ("command", "filtered hand", "raw hand"):
-            dynamic[key] = DynamicError(key, None, Stats(n=0), Stats(n=0))
+    for key in ("command", "filtered hand", "raw hand"):
+        dynamic.setdefault(key, DynamicError(key, None, Stats(n=0), Stats(n=0)))
     settled_s = float(sum(tcp.t[b - 1] - tcp.t[a] for a, b in windows))
 
     latency = (sp.sent_ns - sp.frame_received_ns) / 1e6
@@ -1047,7 +1050,7 @@ def _synchrony(
             lag_verdict=verdict,
             tcp_lag_ms=tcp_lag,
             tcp_alignment=corr,
-            tcp_lag_meaningful=tcp_ok,
+            tcp_alignment_ok=tcp_ok,
         ),
         detail,
     )
@@ -1129,6 +1132,11 @@ def analyze(
         )
     sync, sync_detail = _synchrony(session, clock, cfg, arms, ctx)
     details["synchrony"] = sync_detail
+    details["frames"] = {
+        "timestamp_us": session.frames.timestamp_us,
+        "frame_id": session.frames.frame_id,
+        "capture_delay_ms": dev.delay_ms,
+    }
     if sync.lag_ms is not None and not sync.lag_meaningful:
         notes.append(f"inter-arm lag {sync.lag_ms:+.1f} ms is {sync.lag_verdict}")
     safety: dict[str, int] = {}
@@ -1372,10 +1380,12 @@ def format_report(report: Report) -> str:
         f"p99 {_num(s.skew_ms.p99)} ms, max {_num(s.skew_ms.max)} ms over {s.common_frames} "
         f"frames; signed mean {_num(s.signed_skew_mean_ms)} ms"
     )
-    tcp_note = "" if s.tcp_lag_meaningful else ", not meaningful"
+    tcp_th = report.thresholds.get("tcp_alignment_min", {}).get("value")
+    tcp_note = "at or above" if s.tcp_alignment_ok else "below (or peak at the range's edge)"
     out.append(
-        f"TCP-to-TCP alignment (context only: it includes each hand's own tracking wobble): "
-        f"lag {_num(s.tcp_lag_ms)} ms, alignment {_num(s.tcp_alignment)}{tcp_note}"
+        f"TCP-to-TCP alignment (context only, not the inter-arm lag: it includes each hand's "
+        f"own tracking wobble): lag {_num(s.tcp_lag_ms)} ms, alignment {_num(s.tcp_alignment)}, "
+        f"{tcp_note} the threshold {_num(tcp_th)}"
     )
     f = report.frames
     out.append(

@@ -16,12 +16,19 @@ tens of ms late and a measurement can miss its tolerance for that reason alone; 
 logs its cycle lateness when it stops, and `SimHealth.realtime` says whether it held up.
 
 `daemon_process` runs ``python -m teleop run --config FILE`` as a child for the signal tests.
+
+`CaptureDelayTracking` is the tracking simulator with a known device clock: its frame
+timestamps run ``drift_ppm`` fast and are stamped ``delay(t)`` before the frame's due time (a
+capture -> send delay that varies slowly between 0 and ``amplitude_ms``), with the injected
+delay of every frame kept in ``injected_us``. (The simulator has no such option of its own;
+this overrides its one stamping method, ``_service_us``.)
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
 import re
 import signal
@@ -46,6 +53,9 @@ from teleop.toolkit.report import AnalysisConfig, Report, analyze
 from teleop.toolkit.session import Session, load_session
 
 HOSTS: dict[ArmName, str] = {"left": "127.0.0.81", "right": "127.0.0.82"}
+# Further pairs of this module's own tests (nobody else uses 127.0.0.83..89).
+HOSTS_B: dict[ArmName, str] = {"left": "127.0.0.85", "right": "127.0.0.86"}
+HOSTS_C: dict[ArmName, str] = {"left": "127.0.0.87", "right": "127.0.0.88"}
 F64 = NDArray[np.float64]
 
 # A simulator held real time when no cycle fell 20 periods behind (its "overruns") and the
@@ -53,6 +63,11 @@ F64 = NDArray[np.float64]
 # the 2-core machine it is 2-2.5 ms; with other suites running it reaches 15-40 ms, and then
 # common-mode stalls of both simulators pull the measured inter-arm lag toward 0.
 MAX_REALTIME_P99_US = 4_000.0
+# The in-process tracking simulator sends 120 frames/s (1 % dropped). On an overloaded machine
+# it and the daemon fall behind (frames skipped, targets late, set-points at half rate) even
+# while the controller simulators keep real time; the session is then no ground truth either.
+NOMINAL_FRAME_HZ = 120.0
+MIN_FRAME_FRACTION = 0.9
 
 
 def gt_settings(
@@ -168,15 +183,68 @@ class GroundTruthRun:
     recorder_written: int | None
     recorder_dropped: int | None
     health: dict[ArmName, SimHealth | None]
+    tracking: TrackingSimulator | None = None
+
+    @property
+    def frame_rate_hz(self) -> float:
+        """The rate at which the daemon received tracking frames (0 without frames)."""
+        return self.report.frames.rate_hz or 0.0
 
     @property
     def realtime(self) -> bool:
-        """Both simulators held real time during the session."""
-        return all(h is not None and h.realtime for h in self.health.values())
+        """Both simulators held real time during the session, and the tracking frames kept
+        their rate (the tracking simulator and the daemon were not starved)."""
+        sims = all(h is not None and h.realtime for h in self.health.values())
+        return sims and self.frame_rate_hz >= MIN_FRAME_FRACTION * NOMINAL_FRAME_HZ
 
     def health_text(self) -> str:
-        """The simulators' timing, for assertion messages."""
-        return "; ".join(f"{arm} simulator: {h}" for arm, h in self.health.items())
+        """The simulators' timing and the frame rate, for assertion messages."""
+        sims = "; ".join(f"{arm} simulator: {h}" for arm, h in self.health.items())
+        return f"{sims}; tracking frames at {self.frame_rate_hz:.0f} of {NOMINAL_FRAME_HZ:.0f} Hz"
+
+
+class CaptureDelayTracking(TrackingSimulator):
+    """The tracking simulator with a drifting device clock and a known capture delay.
+
+    A frame due at ``t`` (host monotonic) is stamped ``epoch + (t − t0)(1 + drift) − delay``
+    with ``delay = amplitude (1 − cos 2π (t − t0) / period) / 2``: it varies between 0 and
+    ``amplitude_ms`` slowly enough (at most π·amplitude/period per second) that the stamps keep
+    increasing. ``injected_us`` maps every stamp it produced to its injected delay (µs),
+    ``due_ns`` to the frame's due time (host monotonic ns): the frame's true capture time on
+    the host clock is ``due_ns − injected_us``.
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        drift_ppm: float = 0.0,
+        amplitude_ms: float = 0.0,
+        period_s: float = 3.0,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(*args, **kwargs)
+        self.drift = drift_ppm * 1e-6
+        self.amplitude_us = amplitude_ms * 1e3
+        self.period_s = period_s
+        self.injected_us: dict[int, float] = {}
+        self.due_ns: dict[int, int] = {}
+
+    def _service_us(self, due_ns: int) -> int:
+        since_s = (due_ns - self._epoch_ns) / 1e9
+        delay_us = self.amplitude_us * (1.0 - math.cos(2.0 * math.pi * since_s / self.period_s))
+        delay_us /= 2.0
+        stamp = super()._service_us(due_ns) + int(round(since_s * self.drift * 1e6 - delay_us))
+        self.injected_us[stamp] = delay_us
+        self.due_ns[stamp] = due_ns
+        return stamp
+
+
+TrackingFactory = Callable[[str, int], TrackingSimulator]
+
+
+def default_tracking(motion: str, seed: int) -> TrackingSimulator:
+    """The plain tracking simulator on an ephemeral loopback port."""
+    return TrackingSimulator("127.0.0.1", 0, motion=motion, seed=seed)
 
 
 async def _serve(
@@ -185,8 +253,9 @@ async def _serve(
     duration_s: float,
     motion: str,
     seed: int,
+    tracking: TrackingSimulator,
 ) -> Service:
-    async with TrackingSimulator("127.0.0.1", 0, motion=motion, seed=seed) as sim:
+    async with tracking as sim:
         settings = settings_for(sim.url)
         service = Service(
             settings,
@@ -217,10 +286,14 @@ def run_session(
     hosts: Mapping[ArmName, str] = HOSTS,
     overrides: Mapping[str, Mapping[str, Any]] | None = None,
     config: AnalysisConfig | None = None,
+    tracking: TrackingFactory = default_tracking,
 ) -> GroundTruthRun:
     """Record one session of ``duration_s`` against fresh simulators and analyze it.
 
-    The daemon's logs (warning level, JSON) go to ``<workdir>/<name>/daemon.log``.
+    The daemon's logs (warning level, JSON) go to ``<workdir>/<name>/daemon.log``; each
+    controller simulator records every command it receives to ``<name>/commands-<arm>.jsonl``
+    (its ``--record``, kept for diagnosis). ``tracking(motion, seed)`` builds the tracking
+    simulator (default: the plain one); it is returned in ``GroundTruthRun.tracking``.
     """
     run_dir = workdir / name
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -229,11 +302,18 @@ def run_session(
     def settings_for(url: str) -> Settings:
         return gt_settings(url, run_dir, hosts=hosts, overrides=overrides)
 
+    args = {
+        arm: [*(sim_args or {}).get(arm, ()), "--record", str(run_dir / f"commands-{arm}.jsonl")]
+        for arm in ARM_NAMES
+    }
+    sim = tracking(motion, seed)
     with (run_dir / "daemon.log").open("w", encoding="utf-8") as log:
         configure_logging("warning", "json", stream=log)
         try:
-            with ur_simulators(run_dir, hosts=hosts, args=sim_args):
-                service = asyncio.run(_serve(settings_for, session_path, duration_s, motion, seed))
+            with ur_simulators(run_dir, hosts=hosts, args=args):
+                service = asyncio.run(
+                    _serve(settings_for, session_path, duration_s, motion, seed, sim)
+                )
         finally:
             configure_logging("warning", "json", stream=sys.__stderr__)
     session = load_session(session_path, progress=False)
@@ -249,6 +329,7 @@ def run_session(
         recorder_written=stats.written if stats is not None else None,
         recorder_dropped=stats.dropped if stats is not None else None,
         health={arm: sim_health(run_dir / f"ur-{arm}.log") for arm in ARM_NAMES},
+        tracking=sim,
     )
 
 
