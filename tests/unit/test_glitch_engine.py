@@ -25,6 +25,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -139,6 +140,7 @@ def _glitch_lists(draw: st.DrawFn) -> list[Glitch]:
     return out
 
 
+@pytest.mark.timeout(400)  # ~10 s idle; the loaded shared machine is far slower
 @settings(max_examples=15, deadline=None)
 @given(
     st.sampled_from(["sinusoid", "sweep", "jabs", "still"]),

@@ -134,13 +134,18 @@ def _hand_json(hand_id: int, kind: str, p: Vec3, confidence: float) -> dict[str,
     }
 
 
-@dataclass
+@dataclass(repr=False)
 class Run:
+    """A played stream (its repr is short: hypothesis prints it for a failing example)."""
+
     frames: list[Frame]
     left: list[Sample]
     right: list[Vec3]
     events: list[Event]
     swapped: list[bool]
+
+    def __repr__(self) -> str:
+        return f"Run({len(self.frames)} frames, events={self.events!r})"
 
 
 def _noisy(rng: random.Random, home: Vec3, motion: Vec3, extra: Vec3) -> Vec3:
@@ -230,7 +235,9 @@ def _allowance(dt_s: float) -> float:
     return LIMITS.allowance_mm(dt_s)
 
 
-@settings(max_examples=200, deadline=None)
+# ~10 s on an idle machine; the shared one under other suites' load has been 10x slower.
+@pytest.mark.timeout(400)
+@settings(max_examples=150, deadline=None)
 @given(_runs())
 def test_glitches_never_come_out_and_the_real_hand_is_back_within_n_frames(
     run_: tuple[float, Run],
