@@ -8,6 +8,7 @@ definition precisely because the numbers it returns are the project's published 
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -104,8 +105,10 @@ def student_t_cdf(t: float, df: float) -> float:
     return 1.0 - tail if t >= 0 else tail
 
 
+@functools.lru_cache(maxsize=4096)
 def student_t_quantile(p: float, df: float) -> float:
-    """The ``p`` quantile of Student's t with ``df`` degrees of freedom (bisection, 1e-12)."""
+    """The ``p`` quantile of Student's t with ``df`` degrees of freedom (bisection, 1e-12;
+    memoised: the toolkit asks for the same few quantiles many times)."""
     if not 0.0 < p < 1.0:
         raise ValueError(f"p must be in (0, 1), got {p}")
     if p < 0.5:

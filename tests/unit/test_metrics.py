@@ -418,7 +418,7 @@ def test_edge_of_range_lag_is_flagged_not_meaningful(tmp_path: Path) -> None:
     assert s.tcp_lag_ms is not None and s.tcp_alignment is not None
     assert abs(s.tcp_lag_ms) >= cfg.xcorr_max_lag_s * 1e3 - cfg.xcorr_dt_s * 1e3
     assert s.tcp_alignment >= cfg.xcorr_min_corr  # it is the edge, not the alignment, that flags
-    assert not s.tcp_lag_meaningful
+    assert not s.tcp_alignment_ok
     # Without commands there is no command -> TCP delay, so no inter-arm lag at all.
     assert s.lag_ms is None and not s.lag_meaningful
 
