@@ -15,8 +15,20 @@ from teleop.grip import GripDetector
 from teleop.mapping import ArmMapping, MappingParams, MotionLimits, Workspace
 from teleop.servo_limit import SetpointLimits
 from teleop.settings import Settings, WorkspaceSettings
-from teleop.tracking import HandAssigner
+from teleop.tracking import FrameLimits, HandAssigner
 from teleop.watchdog import Watchdog, WatchdogParams
+
+TARGET_ACCEL_FACTOR = 4.0
+
+
+def frame_limits(settings: Settings) -> FrameLimits:
+    """What the tracking validator accepts (the daemon and the replay alike)."""
+    t = settings.tracking
+    return FrameLimits(
+        max_abs_position_mm=t.max_position_mm,
+        max_message_bytes=t.max_message_bytes,
+        max_hand_speed_mm_s=t.max_hand_speed_mm_s,
+    )
 
 
 def workspace_from_settings(ws: WorkspaceSettings) -> Workspace:
@@ -49,11 +61,16 @@ def mapping_params(settings: Settings, arm: ArmName) -> MappingParams:
         orientation=m.orientation,
         orientation_limit_rad=m.max_orientation_rad,
         workspace=workspace_from_settings(getattr(m, f"workspace_{arm}")),
+        # The configured limits hold per set-point in the arm writers (`setpoint_limits`).
+        # The mapping's per-frame limiter only pre-shapes the targets (consecutive targets
+        # close together, for the reach check along the way) at the speed limit but with
+        # TARGET_ACCEL_FACTOR times the acceleration: at the configured value its braking lag
+        # adds to the writer's (+4.5 ms on a 0.5 Hz sweep in the ideal model).
         limits=MotionLimits(
             max_linear_speed=m.max_linear_speed,
-            max_linear_accel=m.max_linear_accel,
+            max_linear_accel=m.max_linear_accel * TARGET_ACCEL_FACTOR,
             max_angular_speed=m.max_angular_speed,
-            max_angular_accel=m.max_angular_accel,
+            max_angular_accel=m.max_angular_accel * TARGET_ACCEL_FACTOR,
         ),
         filter_kind=m.filter,
         filter_params=filter_params,

@@ -73,7 +73,7 @@ from teleop.calibration import Similarity
 from teleop.engine import Engine, EngineOutput
 from teleop.errors import FrameError, RecordingError
 from teleop.frames import ARM_NAMES, ArmName, Frame, Hand, HandType, Pose, Vec3
-from teleop.pipeline import build_engine
+from teleop.pipeline import build_engine, frame_limits
 from teleop.recorder import Recorder
 from teleop.settings import Settings, load_settings, settings_to_toml
 from teleop.tracking import DeviceEvent, FrameLimits, FrameValidator, Header, parse_message
@@ -701,10 +701,7 @@ def replay(
     source = Path(source)
     if out is not None and out.exists() and out.resolve() == source.resolve():
         raise RecordingError(f"--out {out} is the source itself; choose another file")
-    limits = FrameLimits(
-        max_abs_position_mm=settings.tracking.max_position_mm,
-        max_message_bytes=settings.tracking.max_message_bytes,
-    )
+    limits = frame_limits(settings)
     src = open_source(source, limits)
     cals = _calibrations(settings) if calibrations is None else calibrations
     engine = build_engine(settings, cals)

@@ -51,12 +51,12 @@ from teleop.errors import CalibrationError, TeleopError
 from teleop.frames import ARM_NAMES, ArmName, Frame
 from teleop.logs import get_logger
 from teleop.mapping import MappedTarget
-from teleop.pipeline import build_engine, setpoint_limits
+from teleop.pipeline import build_engine, frame_limits, setpoint_limits
 from teleop.queues import LatestQueue
 from teleop.realtime import reset_thread_priority, set_thread_priority
 from teleop.recorder import Recorder
 from teleop.settings import ArmSettings, Settings, settings_to_toml
-from teleop.tracking import FrameLimits, TrackingClient, TrackingStats
+from teleop.tracking import TrackingClient, TrackingStats
 from teleop.watchdog import SafetyState, Transition
 
 if TYPE_CHECKING:
@@ -203,10 +203,7 @@ class Service:
         self.writers: dict[ArmName, ArmWriter] = {}
         self.tracking = TrackingClient(
             settings.tracking.url,
-            limits=FrameLimits(
-                max_abs_position_mm=settings.tracking.max_position_mm,
-                max_message_bytes=settings.tracking.max_message_bytes,
-            ),
+            limits=frame_limits(settings),
             max_message_bytes=settings.tracking.max_message_bytes,
             backoff_initial_s=settings.tracking.backoff_initial_s,
             backoff_max_s=settings.tracking.backoff_max_s,
