@@ -949,13 +949,22 @@ def servo_floor_ms(
     ``truth``): no filter, no latency, no packetisation; with ``limits`` (max speed m/s, max
     acceleration m/s^2) it is first passed through :func:`limit_motion`. The arm follows it with
     the controller simulator's first-order lag ``tau_s``. Onsets are detected with the toolkit's
-    `AnalysisConfig` defaults (hand > 50 mm/s after 0.2 s at rest, TCP > 50 * gain mm/s after
-    0.1 s at rest, confirmed by the toolkit's peak rule).
+    `AnalysisConfig` defaults and the daemon's still speed as the onset threshold (hand faster
+    than ``safety.still_speed_mm_s`` after 0.2 s at rest, TCP faster than that times the gain
+    after 0.1 s at rest, confirmed by the toolkit's peak rule), as the analysis of a session
+    with the shipped settings does.
     """
     from teleop.toolkit import metrics
     from teleop.toolkit.report import AnalysisConfig
 
     cfg = AnalysisConfig()
+    # The toolkit takes the onset threshold from the session's settings (the daemon's still
+    # speed); the scenarios run the shipped defaults.
+    onset_mm_s = (
+        cfg.hand_onset_mm_s
+        if cfg.hand_onset_mm_s is not None
+        else Settings().safety.still_speed_mm_s
+    )
     t_all: list[float] = []
     truth: dict[str, list[list[float] | None]] = {arm: [] for arm in ARM_NAMES}
     with open(track_path, encoding="utf-8") as fh:
@@ -985,10 +994,10 @@ def servo_floor_ms(
         gt, vt = metrics.speed_on_grid(grid, tcp, **kw)
         confirm = getattr(cfg, "onset_confirm", 1.0)
         on_h = metrics.motion_onsets(
-            gh, vh, threshold=cfg.hand_onset_mm_s, rest_s=cfg.hand_rest_s, confirm=confirm
+            gh, vh, threshold=onset_mm_s, rest_s=cfg.hand_rest_s, confirm=confirm
         )
         on_t = metrics.motion_onsets(
-            gt, vt, threshold=cfg.hand_onset_mm_s * gain, rest_s=cfg.tcp_rest_s, confirm=confirm
+            gt, vt, threshold=onset_mm_s * gain, rest_s=cfg.tcp_rest_s, confirm=confirm
         )
         _, d = metrics.match_onsets(on_h, on_t, window_s=cfg.response_window_s)
         delays += [float(v) * 1e3 for v in d]
