@@ -39,6 +39,15 @@ Scenarios (durations of the measured window after a warm-up: full run, ``quick``
   cost is the p99 of the pooled on-blocks minus that of the off-blocks, with a 95 % interval
   from resampling whole blocks and an A/A figure (alternate blocks of one kind against each
   other); then again without the set-points a machine stall hit, in both kinds of block.
+* ``120-console``: the operator console's cost, judged like the recording's. One 120 Hz run
+  (full 64 s, quick 32 s) with a console page opened and closed in 4 s ABBA blocks
+  (`_interleave_console`; each block measured from 0.25 s after the page is up or gone): open,
+  the page takes the state at ``console.update_rate_hz`` (30 Hz). The page is headless
+  chromium (Playwright, ``/usr/bin/chromium``) in a child process when both are installed,
+  else a WebSocket client in a child process that authenticates and reads every state (the
+  row says which). Rows: the cost on the latency p99 (open - closed) with its interval and A/A
+  noise, the states sent, the snapshot's build time and, with chromium, the page's lag (state
+  read -> drawn, the page's own measure).
 * Every scenario runs `bench.stall_probe` beside it: a process at real-time priority 50 (above
   the daemon's 20) sleeping 5 ms at a time. A wake-up more than 2 ms late is a stall of the
   machine (kernel or hypervisor), not of the daemon; the rows count them per window, so a
@@ -67,13 +76,15 @@ the same ``python -m bench`` run.
 
 Run: ``python -m bench.pipeline [--quick] [--only KEY,...] [--keep DIR]
 [--realtime-priority N]`` with keys ``idle``, ``60``, ``120``, ``120-norec``, ``120-rec2`` (full
-run only), ``120-ab``, ``1000``, ``ours``, ``paper``, ``ours-sweep``, ``paper-sweep``.
+run only), ``120-ab``, ``120-console``, ``1000``, ``ours``, ``paper``, ``ours-sweep``,
+``paper-sweep``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import bisect
+import contextlib
 import gc
 import json
 import math
@@ -164,6 +175,7 @@ class Scenario:
     analyze: bool = False
     recording: bool = True
     interleave_s: float = 0.0  # > 0: recording toggled on/off in blocks of this length
+    console_s: float = 0.0  # > 0: a console page opened/closed in blocks of this length
     # The writers send each target as it is, at once (the pre-limiter staircase: what the arms
     # got before the per-set-point limits), for the before/after rows only.
     staircase: bool = False
@@ -177,6 +189,7 @@ def scenarios(quick: bool) -> list[Scenario]:
             Scenario("120", 120.0, "sinusoid", 1.5, 10.0, probe_s=3.0, cpu=True),
             Scenario("120-norec", 120.0, "sinusoid", 1.5, 10.0, cpu=True, recording=False),
             Scenario("120-ab", 120.0, "sinusoid", 1.5, 16.0, interleave_s=2.0),
+            Scenario("120-console", 120.0, "sinusoid", 1.5, 32.0, console_s=4.0),
             Scenario("1000", 1000.0, "sinusoid", 2.0, 8.0, hold_s=12.0, rss=True),
             Scenario("ours", 60.0, "jabs", 0.5, 10.4, analyze=True),
             Scenario("paper", 60.0, "jabs", 0.5, 10.4, paper=True, analyze=True),
@@ -190,6 +203,7 @@ def scenarios(quick: bool) -> list[Scenario]:
         Scenario("120-norec", 120.0, "sinusoid", 2.0, 30.0, cpu=True, recording=False),
         Scenario("120-rec2", 120.0, "sinusoid", 2.0, 30.0, cpu=True),
         Scenario("120-ab", 120.0, "sinusoid", 2.0, 80.0, interleave_s=2.0),
+        Scenario("120-console", 120.0, "sinusoid", 2.0, 64.0, console_s=4.0),
         Scenario("1000", 1000.0, "sinusoid", 3.0, 20.0, hold_s=280.0, rss=True),
         Scenario("ours", 60.0, "jabs", 0.5, 26.0, analyze=True),
         Scenario("paper", 60.0, "jabs", 0.5, 26.0, paper=True, analyze=True),
@@ -265,6 +279,8 @@ class RunResult:
     # the largest step between consecutive set-points (mm) and implied acceleration (m/s^2).
     max_step_mm: dict[str, float] = field(default_factory=dict)
     max_accel_m_s2: dict[str, float] = field(default_factory=dict)
+    # The console run's figures (`_interleave_console`): the client, states, build times, lags.
+    console: dict[str, Any] = field(default_factory=dict)
 
     @property
     def stalls_ms(self) -> list[float]:
@@ -366,6 +382,9 @@ def scenario_settings(sc: Scenario, url: str, hosts: Sequence[str], workdir: Pat
     data["mapping"]["calibration_dir"] = str(workdir / "calibration")
     if REALTIME_PRIORITY is not None:
         data["loop"]["realtime_priority"] = REALTIME_PRIORITY
+    # Any free port (the console scenario's page is pointed at it): runs beside each other
+    # never compete for the default one.
+    data["console"]["port"] = 0
     if sc.paper:
         data["mapping"]["filter"] = "moving_average"
         data["mapping"]["moving_average_window"] = 5
@@ -425,6 +444,167 @@ async def _interleave_recording(
         service.recorder = recorder
 
 
+# A console page in a child process, driven over stdin: "open" (reply "opened"), "close"
+# (reply the page's render lags as a JSON list, with chromium; [] otherwise), "quit".
+_CONSOLE_CLIENT = r"""
+import asyncio, json, os, sys
+url, mode = sys.argv[1], sys.argv[2]
+base = url.split("/#", 1)[0]
+token = url.split("#token=", 1)[1]
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+async def main():
+    loop = asyncio.get_running_loop()
+    reader = asyncio.StreamReader()
+    await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), sys.stdin)
+    browser = page = ws = consumer = None
+    if mode == "chromium":
+        from playwright.async_api import async_playwright
+        pw = await async_playwright().start()
+        browser = await pw.chromium.launch(executable_path="/usr/bin/chromium", args=ARGS)
+    else:
+        from websockets.asyncio.client import connect
+    print("ready", flush=True)
+    async def consume(ws):
+        async for _ in ws:
+            pass
+    while line := await reader.readline():
+        cmd = line.decode().strip()
+        if cmd == "open" and mode == "chromium":
+            page = await browser.new_page(viewport={"width": 1360, "height": 960})
+            await page.goto(url)
+            await page.wait_for_function("() => window.teleopConsole.renders > 3", timeout=60000)
+            print("opened", flush=True)
+        elif cmd == "open":
+            ws = await connect(base.replace("http", "ws", 1) + "/ws", origin=base)
+            await ws.send(json.dumps({"type": "auth", "token": token}))
+            consumer = asyncio.create_task(consume(ws))
+            print("opened", flush=True)
+        elif cmd == "close" and page is not None:
+            lags = await page.evaluate("() => window.teleopConsole.lags")
+            await page.close()
+            page = None
+            print(json.dumps(lags), flush=True)
+        elif cmd == "close":
+            if ws is not None:
+                await ws.close()
+                consumer.cancel()
+                ws = None
+            print("[]", flush=True)
+        elif cmd == "quit":
+            break
+    if browser is not None:
+        await browser.close()
+        await pw.stop()
+
+asyncio.run(main())
+"""
+
+
+def _console_client_mode() -> str:
+    """"chromium" when Playwright and /usr/bin/chromium are both there, else "ws";
+    ``TELEOP_BENCH_CONSOLE_CLIENT=ws|chromium`` chooses."""
+    import importlib.util
+    import os
+
+    chosen = os.environ.get("TELEOP_BENCH_CONSOLE_CLIENT")
+    if chosen in ("ws", "chromium"):
+        return chosen
+    if os.path.exists("/usr/bin/chromium") and importlib.util.find_spec("playwright"):
+        return "chromium"
+    return "ws"
+
+
+async def _interleave_console(
+    service: Service, task: asyncio.Task[int], sc: Scenario, res: RunResult
+) -> None:
+    """Open and close a console page in blocks of ``sc.console_s`` over the window, in ABBA
+    order (open, closed, closed, open, ...), and collect each block's control-loop latencies
+    from ``BLOCK_SETTLE_S`` after the page is up (its first states drawn) or gone. The page is
+    a child process (`_CONSOLE_CLIENT`), so its own CPU is not this process's."""
+    console = service.console
+    if console is None:
+        raise RuntimeError("the console scenario needs the console (console.enabled)")
+    mode = _console_client_mode()
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable,
+        "-c",
+        _CONSOLE_CLIENT,
+        console.url,
+        mode,
+        stdin=asyncio.subprocess.PIPE,
+        stdout=asyncio.subprocess.PIPE,
+    )
+    assert proc.stdin is not None and proc.stdout is not None
+    stdin, stdout = proc.stdin, proc.stdout
+
+    async def ask(cmd: str) -> bytes:
+        stdin.write(cmd.encode() + b"\n")
+        await stdin.drain()
+        async with asyncio.timeout(90.0):
+            return await stdout.readline()
+
+    m = service.metrics
+    stats = console.stats
+    lags: list[float] = []
+    built_open = 0.0
+    open_s = 0.0
+    try:
+        async with asyncio.timeout(90.0):
+            if (await stdout.readline()).strip() != b"ready":
+                raise RuntimeError("the console page process did not start")
+        blocks = max(4, round(sc.window_s / sc.console_s) // 4 * 4)
+        build0 = len(stats.build_us)
+        sent0, dropped0 = stats.frames_sent, stats.frames_dropped
+        for i in range(blocks):
+            on = i % 4 in (0, 3)
+            block_start = time.monotonic()
+            if on:
+                if (await ask("open")).strip() != b"opened":
+                    raise RuntimeError("the console page did not open")
+            elif i % 4 == 1:  # closed after an open block
+                lags += [float(v) for v in json.loads(await ask("close") or b"[]")]
+            await asyncio.sleep(BLOCK_SETTLE_S)
+            sp0 = {a: m.setpoints[a] for a in ARM_NAMES}
+            built0 = stats.frames_built
+            start_ns = time.monotonic_ns()
+            await asyncio.sleep(max(0.5, sc.console_s - (time.monotonic() - block_start)))
+            end_ns = time.monotonic_ns()
+            if on:
+                built_open += stats.frames_built - built0
+                open_s += (end_ns - start_ns) / 1e9
+            block: list[float] = []
+            sent: list[int] = []
+            for a in ARM_NAMES:
+                block += _tail(list(m.latency_ms[a]), m.setpoints[a] - sp0[a])
+                sent += [int(v) for v in _tail(list(m.sent_ns[a]), m.setpoints[a] - sp0[a])]
+            res.blocks.append(Block(on, start_ns, end_ns, block, sent))
+            if task.done():
+                raise RuntimeError("the daemon stopped during the measurement")
+            if on and i % 4 == 3:  # the block pattern ends open: close before the next
+                lags += [float(v) for v in json.loads(await ask("close") or b"[]")]
+        build = list(stats.build_us)[build0:]
+        res.console = {
+            "client": mode,
+            "states_per_s_open": built_open / open_s if open_s else math.nan,
+            "sent": stats.frames_sent - sent0,
+            "dropped": stats.frames_dropped - dropped0,
+            "build_us": build,
+            "lag_ms": lags,
+        }
+    finally:
+        with contextlib.suppress(ConnectionError, RuntimeError):
+            stdin.write(b"quit\n")
+            await stdin.drain()
+        try:
+            async with asyncio.timeout(20.0):
+                await proc.wait()
+        except TimeoutError:
+            proc.kill()
+            await proc.wait()
+
+
 async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunResult) -> None:
     task = asyncio.create_task(service.run(), name="daemon")
     started = asyncio.create_task(service.started.wait())
@@ -470,6 +650,8 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
             res.rss.append((0.0, rss_bytes()))
         if sc.interleave_s:
             await _interleave_recording(service, task, sc, res)
+        if sc.console_s:
+            await _interleave_console(service, task, sc, res)
         while (elapsed := time.monotonic() - t0) < sc.window_s:
             await asyncio.sleep(min(1.0, sc.window_s - elapsed))
             if sc.rss:
@@ -1181,6 +1363,7 @@ def rows_for(results: dict[str, RunResult], quick: bool) -> list[Row]:
             )
     rows += _recording_rows(results)
     rows += _interleaved_rows(results)
+    rows += _console_rows(results)
     idle = results.get("idle")
     if idle is not None and idle.lag_with_ms:
         rows.append(row("event-loop lag p99, idle loop", summarize(idle.wake_with_ms).p99, "ms"))
@@ -1430,6 +1613,101 @@ def _interleaved_rows(results: dict[str, RunResult]) -> list[Row]:
             rows += [
                 row(
                     "recording's cost on latency p99, set-points clear of machine stalls",
+                    c_cost,
+                    "ms",
+                    goal=f"({left_out} of {pooled_on.n + pooled_off.n} set-points left out)",
+                ),
+                row("  95 % interval of that cost, low", c_low, "ms"),
+                row("  95 % interval of that cost, high", c_high, "ms"),
+                row("  A/A noise of that cost", c_noise, "ms"),
+            ]
+    return rows
+
+
+CONSOLE_COST_P99_MS = 0.1  # issue 14: the console never slows the control loop
+CONSOLE_LAG_P99_MS = 50.0  # the page's lag behind the daemon's state
+
+
+def _console_rows(results: dict[str, RunResult]) -> list[Row]:
+    """The console's cost from one run with a page opened and closed in ABBA blocks, judged
+    as the recording's is (`_interleaved_rows`): p99 open - closed of the pooled blocks, its
+    95 % interval and A/A noise, again clear of machine stalls; then what the console did."""
+    res = results.get("120-console")
+    if res is None or len(res.blocks_on) < 2 or len(res.blocks_off) < 2:
+        return []
+    on, off = res.blocks_on, res.blocks_off
+    if not all(on) or not all(off):
+        return [row("console's cost, interleaved: a block had no set-points", math.nan, "ms")]
+    client = res.console.get("client", "?")
+    page = "chromium page" if client == "chromium" else "WebSocket client"
+    cost, low, high, noise = _cost_with_interval(on, off)
+    pooled_on = summarize([v for b in on for v in b])
+    pooled_off = summarize([v for b in off for v in b])
+    blocks = f"{len(on)}+{len(off)} blocks of {res.scenario.console_s:g} s"
+    build = summarize(res.console.get("build_us", []))
+    rows = [
+        row(
+            f"control-loop latency p99 @120 Hz, console {page} open ({blocks})",
+            pooled_on.p99,
+            "ms",
+        ),
+        row("control-loop latency p99 @120 Hz, console closed", pooled_off.p99, "ms"),
+        row(
+            f"console's cost on latency p99 @120 Hz ({page} open - closed)",
+            cost,
+            "ms",
+            le=CONSOLE_COST_P99_MS,
+            goal=f"<= {CONSOLE_COST_P99_MS:g} ms",
+        ),
+        row("  95 % interval of that cost (blocks resampled), low", low, "ms"),
+        row("  95 % interval of that cost (blocks resampled), high", high, "ms"),
+        row("  A/A noise: alternate blocks of the same kind, mean |p99 difference|", noise, "ms"),
+        row(
+            "console's cost on latency p50 @120 Hz (open - closed)",
+            pooled_on.p50 - pooled_off.p50,
+            "ms",
+        ),
+        row(
+            "console: states per second while open",
+            res.console.get("states_per_s_open", math.nan),
+            "/s",
+            ge=27.0,
+            goal=">= 27 (30 Hz)",
+            digits=1,
+        ),
+        row("console: states a page could not take (dropped)", res.console.get("dropped"), ""),
+        row("console: state build + serialise p50", build.p50, "us", digits=0),
+        row("console: state build + serialise p99", build.p99, "us", digits=0),
+        *_stall_rows(res, "@120 Hz, console run"),
+        row(
+            "  machine stalls > 5 ms in console-open blocks",
+            res.stalls_in_blocks(True),
+            "",
+            goal=f"(in closed blocks: {res.stalls_in_blocks(False)})",
+        ),
+    ]
+    lags = res.console.get("lag_ms", [])
+    if lags:
+        lag = summarize(lags)
+        rows += [
+            row("console page lag p50 (state read -> drawn, chromium)", lag.p50, "ms", digits=1),
+            row(
+                "console page lag p99 (state read -> drawn, chromium)",
+                lag.p99,
+                "ms",
+                le=CONSOLE_LAG_P99_MS,
+                goal=f"<= {CONSOLE_LAG_P99_MS:g} ms",
+                digits=1,
+            ),
+        ]
+    if all(len(b.sent_ns) == len(b.latency_ms) for b in res.blocks):
+        clear_on, clear_off = _clear_of_stalls(res)
+        if all(clear_on) and all(clear_off):
+            c_cost, c_low, c_high, c_noise = _cost_with_interval(clear_on, clear_off)
+            left_out = pooled_on.n + pooled_off.n - sum(len(b) for b in clear_on + clear_off)
+            rows += [
+                row(
+                    "console's cost on latency p99, set-points clear of machine stalls",
                     c_cost,
                     "ms",
                     goal=f"({left_out} of {pooled_on.n + pooled_off.n} set-points left out)",

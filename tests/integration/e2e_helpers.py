@@ -103,6 +103,8 @@ def settings_data(
         "recording": {"enabled": True, "directory": str(workdir / "sessions")},
         "control": {"socket": str(workdir / "c.sock")},
         "logging": {"level": "warning", "format": "json", "metrics_interval_s": 1.0},
+        # Any free port: daemons of tests running beside each other never compete for 8765.
+        "console": {"port": 0},
         "loop": {"uvloop": False},
     }
     return deep_merge(data, overrides or {})
