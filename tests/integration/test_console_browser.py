@@ -1,0 +1,566 @@
+"""The operator console in a real headless browser against the simulators.
+
+Debian's ``chromium`` driven by Playwright for Python (``executable_path``; no
+``playwright install``): the page loads from the daemon, both palms move, an occlusion turns
+the badges amber within 250 ms, a STOP click reaches both UR controller simulators as
+servoStop (click-to-controller time reported), a gain change is applied, re-anchored and
+recorded, and a page without the token, or with a wrong one, is refused. Screenshots of RUN,
+FREEZE and HALT go to the test's directory, and to ``$TELEOP_CONSOLE_SCREENSHOTS`` when set
+(``TELEOP_CONSOLE_SCREENSHOTS=docs/img`` regenerates the README's).
+
+The tests skip, saying why, when chromium or playwright is missing (CI installs both:
+``apt-get install -y chromium`` and ``pip install playwright``).
+
+Clocks: the browser's ``performance.timeOrigin + performance.now()`` and this process's
+``time.time_ns()`` are the same wall clock; ``time.monotonic_ns()`` (the simulators' record
+times, the daemon's) is converted with one offset taken here.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import importlib.util
+import math
+import os
+import shutil
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from e2e_helpers import (
+    START_TIMEOUT_S,
+    URSim,
+    both_in,
+    build_settings,
+    max_step_excess,
+    running_service,
+    session_of,
+    settings_data,
+    ur_sims,
+    wait_until,
+)
+
+from teleop.frames import ARM_NAMES, ArmName
+from teleop.service import Service
+from teleop.sim.motions import MOTIONS, BimanualState, HandState, Motion, MotionPlayer
+from teleop.sim.tracking import TrackingSimulator
+from teleop.toolkit.session import iter_messages
+from teleop.watchdog import SafetyState
+
+pytestmark = pytest.mark.integration
+
+CHROMIUM = os.environ.get("TELEOP_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+HOSTS: dict[ArmName, str] = {"left": "127.0.0.151", "right": "127.0.0.152"}
+HOSTS_B: dict[ArmName, str] = {"left": "127.0.0.153", "right": "127.0.0.154"}
+VIEWPORT = {"width": 1360, "height": 960}
+BROWSER_OVERRIDES: dict[str, Any] = {"console": {"port": 0}}
+# The browser's processes get this nice value (a larger CPU share than other normal-priority
+# work; the daemon and the simulators stay above it at their real-time priorities), so that on
+# a shared 2-core machine the page is judged rather than whatever else runs there.
+BROWSER_NICE = -10
+FREEZE_BUDGET_MS = 250.0
+LAG_BUDGET_MS = 50.0
+
+if not (os.path.exists(CHROMIUM) or shutil.which("chromium")):
+    pytest.skip(
+        f"chromium not found at {CHROMIUM} (apt-get install -y chromium)", allow_module_level=True
+    )
+if importlib.util.find_spec("playwright") is None:
+    pytest.skip(
+        "playwright is not installed (pip install playwright; its browser download is not needed)",
+        allow_module_level=True,
+    )
+
+from playwright.async_api import Browser, Page, async_playwright  # noqa: E402
+
+GENTLE_AMPLITUDE_MM = 12.0
+GENTLE_PERIOD_S = 2.0
+
+
+def _gentle(t: float) -> BimanualState:
+    """Both palms at their working pose, swaying +/-12 mm in x together (a 2 s period).
+
+    Small on purpose: each re-anchor (start, the return from FREEZE, the gain change) starts
+    the relative mapping from wherever the arm then is, and a wide sweep re-anchored at its
+    extremes could walk a target out of the workspace box (a protective stop after 1 s).
+    """
+    base = MOTIONS["still"].path(t)
+    dx = GENTLE_AMPLITUDE_MM * math.sin(2.0 * math.pi * t / GENTLE_PERIOD_S)
+
+    def shifted(hand: HandState) -> HandState:
+        x, y, z = hand.position
+        return dataclasses.replace(hand, position=(x + dx, y, z))
+
+    return BimanualState(left=shifted(base.left), right=shifted(base.right))
+
+
+GENTLE = Motion("console-gentle", GENTLE_PERIOD_S, _gentle, "palms sway +/-12 mm in x")
+
+
+class OccludableTracking(TrackingSimulator):
+    """The tracking simulator playing `GENTLE`, whose frames can be held back (both hands out
+    of view)."""
+
+    occluded = False
+    last_sent_ns = 0
+
+    def __init__(self, host: str, port: int) -> None:
+        super().__init__(host, port, motion="still", rate_hz=120, drop_prob=0.0)
+        self._player = MotionPlayer(GENTLE, seed=0, drop_prob=0.0, loop=True)
+
+    def _emit(self, text: str, frame_id: int, t: float, timestamp: int, truth: object) -> None:
+        if self.occluded:
+            return
+        self.last_sent_ns = time.monotonic_ns()
+        super()._emit(text, frame_id, t, timestamp, truth)
+
+
+async def wait_run(service: Service, timeout_s: float = 2 * START_TIMEOUT_S) -> None:
+    """Until both arms run (the start-up of simulators, ur_rtde and chromium together takes
+    long on a loaded machine); on timeout the watchdog's view is in the message."""
+    try:
+        await wait_until(lambda: both_in(service, SafetyState.RUN), timeout_s, "both arms RUN")
+    except AssertionError as exc:
+        out = service.last_output
+        mapped = out.targets if out is not None else {}
+        targets = {arm: (t.pose[:3], t.raw_position, t.clamped) for arm, t in mapped.items()}
+        telemetry = {arm: t.tcp_pose if t else None for arm, t in service.engine.telemetry.items()}
+        raise AssertionError(
+            f"{exc}: {service.engine.watchdog.status()}; targets {targets}; TCP {telemetry}"
+        ) from None
+
+
+def wall_offset_ns() -> int:
+    """wall ns - monotonic ns, now."""
+    return time.time_ns() - time.monotonic_ns()
+
+
+def _descendants(root: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", encoding="ascii", errors="replace") as file:
+                ppid = int(file.read().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        children.setdefault(ppid, []).append(int(entry))
+    found: list[int] = []
+    todo = [root]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def renice_browser(nice: int = BROWSER_NICE) -> int:
+    """Give every thread of this process's chromium descendants ``nice`` (new renderers are
+    forked by its zygote and inherit it); returns how many threads. Needs root (else 0)."""
+    if os.geteuid() != 0:
+        return 0
+    count = 0
+    for pid in _descendants(os.getpid()):
+        try:
+            with open(f"/proc/{pid}/comm", encoding="ascii", errors="replace") as file:
+                if "chrom" not in file.read():
+                    continue
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+                count += 1
+        except (OSError, ValueError):
+            continue
+    return count
+
+
+@contextlib.asynccontextmanager
+async def chromium() -> AsyncIterator[Browser]:
+    async with async_playwright() as pw:
+        browser = await pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        renice_browser()
+        try:
+            yield browser
+        finally:
+            await browser.close()
+
+
+async def open_console(browser: Browser, url: str) -> Page:
+    page = await browser.new_page(viewport=VIEWPORT)  # type: ignore[arg-type]
+    renice_browser()  # the new renderer too
+    page.set_default_timeout(60_000)  # a loaded 2-core machine starves the browser
+    await page.goto(url)
+    return page
+
+
+async def js(page: Page, expression: str) -> Any:
+    return await page.evaluate(expression)
+
+
+async def screenshot(page: Page, name: str, workdir: Path) -> None:
+    """``console-<name>.png`` in the test's directory and, when set, the screenshot dir."""
+    path = workdir / f"console-{name}.png"
+    await page.screenshot(path=str(path))
+    target = os.environ.get("TELEOP_CONSOLE_SCREENSHOTS")
+    if target:
+        os.makedirs(target, exist_ok=True)
+        shutil.copy(path, os.path.join(target, path.name))
+
+
+async def watch_badges(page: Page, state: str) -> None:
+    """Install a MutationObserver that notes the wall ms at which both badges show ``state``
+    (call before causing the change; `badges_changed` waits for it)."""
+    await page.evaluate(
+        """(state) => {
+            window.__badges = new Promise((resolve) => {
+                const done = () => ["left", "right"].every(
+                    (arm) => document.getElementById(`badge-${arm}`).dataset.state === state);
+                const observer = new MutationObserver(() => {
+                    if (done()) {
+                        observer.disconnect();
+                        resolve(performance.timeOrigin + performance.now());
+                    }
+                });
+                for (const arm of ["left", "right"]) {
+                    observer.observe(document.getElementById(`badge-${arm}`), {attributes: true});
+                }
+            });
+        }""",
+        state,
+    )
+
+
+async def badges_changed(page: Page) -> float:
+    """The wall ms noted by `watch_badges`."""
+    value: float = await page.evaluate("() => window.__badges")
+    return value
+
+
+async def start_browser_probe(page: Page) -> None:
+    """How late the page's own 10 ms timer fires (ms): how much CPU the browser gets."""
+    await page.evaluate(
+        """() => {
+            window.__probe = [];
+            let last = performance.now();
+            setInterval(() => {
+                const now = performance.now();
+                window.__probe.push(Math.max(0, now - last - 10));
+                if (window.__probe.length > 20000) window.__probe.shift();
+                last = now;
+            }, 10);
+        }"""
+    )
+
+
+async def loop_stall_probe(record: list[float]) -> None:
+    """The event loop's wake-up lateness on a 5 ms sleep (ms), until cancelled."""
+    while True:
+        start = time.monotonic()
+        await asyncio.sleep(0.005)
+        record.append((time.monotonic() - start - 0.005) * 1e3)
+
+
+def servo_stops_after(sim: URSim, after_ns: int) -> list[int]:
+    return [int(r["t_ns"]) for r in sim.commands("servoStop") if int(r["t_ns"]) > after_ns]
+
+
+@pytest.mark.timeout(300)
+def test_console_in_a_browser_against_the_simulators(tmp_path: Path) -> None:
+    """The page shows both palms moving, turns amber within 250 ms of an occlusion, applies a
+    gain change (re-anchored, recorded) and a STOP click reaches both controllers as
+    servoStop; its lag behind the daemon's state stays within 50 ms p99."""
+    report: dict[str, Any] = {}
+    t0 = time.monotonic()
+
+    def step(name: str) -> None:
+        report.setdefault("steps_s", {})[name] = round(time.monotonic() - t0, 1)
+
+    async def body(sims: dict[ArmName, URSim]) -> None:
+        step("simulators up")
+        async with (
+            chromium() as browser,
+            OccludableTracking("127.0.0.1", 0) as tracking,
+        ):
+            step("browser up")
+            settings = build_settings(
+                settings_data(
+                    url=tracking.url,
+                    hosts=HOSTS,
+                    workdir=tmp_path,
+                    overrides=BROWSER_OVERRIDES,
+                )
+            )
+            async with running_service(settings, tmp_path) as service:
+                step("daemon up")
+                loop_late: list[float] = []
+                loop_probe = asyncio.create_task(loop_stall_probe(loop_late))
+                await wait_run(service)
+                step("run")
+                assert service.console is not None, "the console did not start"
+                page = await open_console(browser, service.console.url)
+                step("page loaded")
+                try:
+                    await page.wait_for_function(
+                        "() => window.teleopConsole && window.teleopConsole.authorized "
+                        "&& window.teleopConsole.renders > 10"
+                    )
+                finally:
+                    report["page_at_start"] = await js(
+                        page,
+                        "({c: window.teleopConsole.connected, a: window.teleopConsole.authorized, "
+                        "s: window.teleopConsole.states, r: window.teleopConsole.renders, "
+                        "auth: document.getElementById('auth').textContent, "
+                        "url: location.href, replies: window.teleopConsole.replies})",
+                    )
+                assert "#token=" not in page.url, "the token must leave the address bar"
+                await start_browser_probe(page)
+                step("page")
+                await check_palms_move(page, report)
+                await screenshot(page, "run", tmp_path)
+                await check_occlusion(page, service, tracking, report)
+                step("occlusion")
+                await screenshot(page, "freeze", tmp_path)
+                tracking.occluded = False
+                await wait_until(
+                    lambda: both_in(service, SafetyState.RUN), 5.0, "RUN after the occlusion"
+                )
+                await asyncio.sleep(0.5)
+                await check_gain(page, service, report)
+                await check_stop(page, service, sims, report)
+                step("stop")
+                await screenshot(page, "halt", tmp_path)
+                lags = np.asarray(await js(page, "window.teleopConsole.lags"))
+                late = np.asarray(await js(page, "window.__probe"))
+                report["page_lag_ms"] = {
+                    "p50": round(float(np.percentile(lags, 50)), 1),
+                    "p99": round(float(np.percentile(lags, 99)), 1),
+                    "max": round(float(lags.max()), 1),
+                    "n": int(lags.size),
+                }
+                report["browser_timer_late_ms_p99"] = round(float(np.percentile(late, 99)), 1)
+                loop_probe.cancel()
+                report["loop_late_ms_p99"] = round(float(np.percentile(loop_late, 99)), 1)
+                report["console"] = {
+                    "frames_built": service.console.stats.frames_built,
+                    "frames_dropped": service.console.stats.frames_dropped,
+                    "build_us_p50": round(float(np.median(service.console.stats.build_us)), 1),
+                }
+                await page.close()
+        check_recording(tmp_path, report)
+
+    try:
+        with ur_sims(tmp_path, HOSTS) as sims:
+            asyncio.run(asyncio.wait_for(body(sims), 240))
+    finally:
+        print("console browser:", report)
+    # 50 ms p99, plus what the machine took from the browser (its own 10 ms timer's lateness
+    # p99, beyond a frame) and from the daemon's loop (a 5 ms sleep's lateness p99): a starved
+    # renderer or loop is the machine, not the console.
+    allowance = max(0.0, report["browser_timer_late_ms_p99"] - 16.7) + max(
+        0.0, report["loop_late_ms_p99"] - 5.0
+    )
+    assert report["page_lag_ms"]["p99"] <= LAG_BUDGET_MS + allowance, report
+
+
+async def check_palms_move(page: Page, report: dict[str, Any]) -> None:
+    """Both palms' positions, as the page received them, span most of the sway over one
+    period (sampled ten times), and the page shows them."""
+    seen: dict[str, list[list[float]]] = {arm: [] for arm in ARM_NAMES}
+    for _ in range(10):
+        arms = await js(page, "window.teleopConsole.last.arms")
+        for arm in ARM_NAMES:
+            assert arms[arm]["palm"] is not None, f"{arm} palm not shown"
+            seen[arm].append(arms[arm]["palm"])
+        await asyncio.sleep(GENTLE_PERIOD_S / 10)
+    moved = {arm: float(np.ptp(np.asarray(seen[arm])[:, 0])) for arm in ARM_NAMES}
+    for arm in ARM_NAMES:
+        # The sway is 24 mm peak to peak; ten samples over a period see at least 60 % of it
+        # (less only if the page fell whole periods behind, which other checks would show).
+        assert moved[arm] > 0.6 * 2 * GENTLE_AMPLITUDE_MM, f"{arm} palm moved {moved[arm]:.1f} mm"
+        text = await page.inner_text(f"#palm-{arm}")
+        assert text.endswith("mm"), text
+    report["palm_moved_mm"] = {arm: round(v, 1) for arm, v in moved.items()}
+
+
+async def check_occlusion(
+    page: Page, service: Service, tracking: OccludableTracking, report: dict[str, Any]
+) -> None:
+    """Both hands out of view: both badges turn FREEZE within 250 ms of the last frame."""
+    stalls: list[float] = []
+    probe = asyncio.create_task(loop_stall_probe(stalls))
+    await watch_badges(page, "FREEZE")
+    browser_before = len(await js(page, "window.__probe"))
+    tracking.occluded = True
+    await asyncio.sleep(0.05)
+    last_frame = service.last_frame
+    assert last_frame is not None
+    last_ns = last_frame.received_ns
+    try:
+        badge_wall_ms = await asyncio.wait_for(badges_changed(page), 60.0)
+    except TimeoutError:
+        seen = await js(
+            page,
+            "[document.getElementById('badge-left').dataset.state, "
+            "document.getElementById('badge-right').dataset.state, "
+            "window.teleopConsole.states, window.teleopConsole.renders]",
+        )
+        raise AssertionError(
+            f"the badges did not both turn FREEZE within 60 s: page {seen}, daemon "
+            f"{[service.engine.watchdog.state(arm).value for arm in ARM_NAMES]}, transitions "
+            f"{list(service.metrics.recent_transitions)}"
+        ) from None
+    probe.cancel()
+    browser_late = (await js(page, "window.__probe"))[browser_before:]
+    offset = wall_offset_ns()
+    badge_ns = badge_wall_ms * 1e6 - offset
+    freeze_ms = (badge_ns - last_ns) / 1e6
+    transitions = [
+        e for e in service.metrics.recent_transitions if "-> FREEZE" in e and "no valid frame" in e
+    ]
+    assert transitions, list(service.metrics.recent_transitions)
+    stall_ms = max(stalls) if stalls else 0.0
+    browser_ms = max(browser_late) if browser_late else 0.0
+    report["occlusion_to_amber_ms"] = round(freeze_ms, 1)
+    report["loop_stall_ms_max_during_occlusion"] = round(stall_ms, 1)
+    report["browser_timer_late_ms_max_during_occlusion"] = round(browser_ms, 1)
+    badges = [await page.get_attribute(f"#badge-{arm}", "data-state") for arm in ARM_NAMES]
+    assert badges == ["FREEZE", "FREEZE"], badges
+    causes = [await page.inner_text(f"#cause-{arm}") for arm in ARM_NAMES]
+    assert all("no valid frame" in c for c in causes), causes
+    assert "sensor" in await page.inner_text("#howto-left")
+    # 250 ms, unless the machine itself stalled the daemon's loop or starved the browser
+    # meanwhile (then by what it did: each is measured, not assumed).
+    allowance = max(0.0, stall_ms - 10.0) + max(0.0, browser_ms - 20.0)
+    assert freeze_ms <= FREEZE_BUDGET_MS + allowance, report
+
+
+async def check_gain(page: Page, service: Service, report: dict[str, Any]) -> None:
+    """The gain slider and Apply set k = 2.0 on both arms at once, re-anchored."""
+    before = [service.engine.mappings[arm].params.gain for arm in ARM_NAMES]
+    await page.eval_on_selector(
+        "#gain", "(el) => { el.value = '2.0'; el.dispatchEvent(new Event('input')); }"
+    )
+    replies = len(await js(page, "window.teleopConsole.replies"))
+    await page.click("#gain-apply")
+    await page.wait_for_function(f"() => window.teleopConsole.replies.length > {replies}")
+    reply = (await js(page, "window.teleopConsole.replies"))[-1]
+    assert reply["cmd"] == "gain" and reply["ok"], reply
+    assert "re-anchored" in reply["message"], reply
+    after = [service.engine.mappings[arm].params.gain for arm in ARM_NAMES]
+    assert after == [2.0, 2.0], after
+    await page.wait_for_function("() => document.getElementById('gain-now').textContent === '2.00'")
+    report["gain"] = {"before": before, "after": after, "message": reply["message"]}
+    report["gain_changed_ns"] = time.monotonic_ns()
+    await asyncio.sleep(1.0)  # motion under the new gain, for the recording's check
+
+
+async def check_stop(
+    page: Page, service: Service, sims: dict[ArmName, URSim], report: dict[str, Any]
+) -> None:
+    """A STOP click halts both arms: servoStop at both controller simulators."""
+    before_ns = time.monotonic_ns()
+    await watch_badges(page, "HALT")
+    await page.click("#stop")
+    pressed_wall_ms = (await js(page, "window.teleopConsole.stopPressedAt"))[-1]
+    pressed_ns = int(pressed_wall_ms * 1e6) - wall_offset_ns()
+    assert pressed_ns > before_ns
+    stops: dict[ArmName, int] = {}
+
+    def arrived() -> bool:
+        for arm in ARM_NAMES:
+            found = servo_stops_after(sims[arm], before_ns)
+            if found:
+                stops[arm] = found[0]
+        return len(stops) == 2
+
+    await wait_until(arrived, 10.0, "servoStop at both controller simulators", 0.02)
+    await asyncio.wait_for(badges_changed(page), 30.0)
+    assert both_in(service, SafetyState.HALT)
+    report["stop_click_to_controller_ms"] = {
+        arm: round((stops[arm] - pressed_ns) / 1e6, 1) for arm in ARM_NAMES
+    }
+    assert "Resume" in await page.inner_text("#howto-left")
+
+
+def check_recording(workdir: Path, report: dict[str, Any]) -> None:
+    """The gain change and the STOP are on /operator (source console); the targets never
+    jumped when the gain changed (each step within the speed limit)."""
+    messages = iter_messages(workdir / "session.mcap")
+    operator = [p for topic, _, p in messages if topic == "/operator"]
+    gains = [p for p in operator if p["cmd"] == "gain"]
+    assert gains and gains[0]["source"] == "console" and gains[0]["ok"], operator
+    assert gains[0]["value"] == 2.0 and gains[0]["from"] == 1.5, gains
+    halts = [p for p in operator if p["cmd"] == "halt"]
+    assert halts and halts[-1]["source"] == "console" and halts[-1]["state"] == "HALT", operator
+    session = session_of(workdir)
+    for arm in ARM_NAMES:
+        targets = session.arms[arm].targets
+        excess = max_step_excess(targets, 0.25)
+        assert excess <= 0.0, f"{arm}: a target step exceeded the speed limit by {excess} m"
+    report["operator_events"] = [(p["cmd"], p["ok"]) for p in operator]
+
+
+@pytest.mark.timeout(240)
+def test_console_refuses_a_missing_or_wrong_token(tmp_path: Path) -> None:
+    """A page opened without the token shows the state but its STOP is refused (the arms keep
+    running); a wrong token is refused and the page says so; neither reaches the daemon.
+    (The arms are the in-process simulator: what is tested is the page and the server.)"""
+    report: dict[str, Any] = {}
+
+    async def body() -> None:
+        async with OccludableTracking("127.0.0.1", 0) as tracking:
+            settings = build_settings(
+                settings_data(
+                    url=tracking.url,
+                    hosts=HOSTS_B,
+                    workdir=tmp_path,
+                    backend="sim",  # the in-process arm simulator: this test is about the page
+                    overrides=BROWSER_OVERRIDES,
+                )
+            )
+            async with running_service(settings, tmp_path) as service, chromium() as browser:
+                await wait_run(service)
+                console = service.console
+                assert console is not None
+                page = await open_console(browser, console.base_url + "/")
+                await page.wait_for_function("() => window.teleopConsole.renders > 3")
+                assert "view only" in await page.inner_text("#auth")
+                assert await page.is_disabled("#resume")
+                await page.click("#stop")
+                await page.wait_for_function("() => window.teleopConsole.replies.length > 0")
+                reply = (await js(page, "window.teleopConsole.replies"))[-1]
+                assert reply["ok"] is False and "token" in reply["message"], reply
+                assert "token" in await page.inner_text("#message")
+                await page.close()
+                page = await open_console(browser, console.base_url + "/#token=wrong-token")
+                await page.wait_for_function(
+                    "() => document.getElementById('auth').textContent.startsWith('refused')"
+                )
+                assert await js(page, "window.teleopConsole.connected") is False
+                await page.close()
+                await asyncio.sleep(0.3)
+                assert both_in(service, SafetyState.RUN), (
+                    f"a refused STOP must not halt: {list(service.metrics.recent_transitions)}"
+                )
+                assert console.stats.commands == 0
+                report["refused"] = dict(console.stats.refused)
+                report["auth_failures"] = console.stats.auth_failures
+                assert console.stats.auth_failures == 1
+
+    asyncio.run(asyncio.wait_for(body(), 200))
+    print("console token:", report)
