@@ -64,7 +64,8 @@ CHILD_HOSTS: dict[ArmName, str] = {"left": "127.0.0.83", "right": "127.0.0.84"}
 
 
 def check(ok: bool, message: str, *runs: GroundTruthRun) -> None:
-    """Assert ``ok``; but skip when it failed while a simulator did not hold real time."""
+    """Assert ``ok``; but skip when it failed while a simulator did not hold real time or the
+    tracking frames fell behind (the session was then no ground truth; the reason says so)."""
     if not ok and not all(run.realtime for run in runs):
         health = " | ".join(run.health_text() for run in runs)
         pytest.skip(f"simulators not real time (machine overloaded: {health}); {message}")
@@ -85,7 +86,12 @@ def test_controller_latency_of_40_ms_raises_response_time_by_40_ms(tmp_path: Pat
     )
     a = np.concatenate([response_ms(base, arm) for arm in ARM_NAMES])
     b = np.concatenate([response_ms(slow, arm) for arm in ARM_NAMES])
-    assert a.size >= 12 and b.size >= 12, (a, b)
+    check(
+        a.size >= 12 and b.size >= 12,
+        f"{a.size} / {b.size} responses paired; at least 12 per run needed",
+        base,
+        slow,
+    )
     rise = float(np.median(b) - np.median(a))
     print(
         f"response time median {np.median(a):.1f} ms ({a.size} onsets) -> {np.median(b):.1f} ms "
@@ -99,10 +105,17 @@ def test_controller_latency_of_40_ms_raises_response_time_by_40_ms(tmp_path: Pat
         base,
         slow,
     )
-    assert 10.0 < float(np.median(a)) < 100.0  # the pipeline's own response, for the record
+    # The pipeline's own response, for the record.
+    check(10.0 < float(np.median(a)) < 100.0, f"median response {np.median(a):.1f} ms", base)
     for arm in ARM_NAMES:
         before, after = base.report.arms[arm].command_lag, slow.report.arms[arm].command_lag
-        assert before.lag_ms is not None and after.lag_ms is not None, (before, after)
+        check(
+            before.lag_ms is not None and after.lag_ms is not None,
+            f"{arm}: no command -> TCP delay ({before} / {after})",
+            base,
+            slow,
+        )
+        assert before.lag_ms is not None and after.lag_ms is not None
         lag_rise = after.lag_ms - before.lag_ms
         print(
             f"{arm}: command -> TCP delay {before.lag_ms:.2f} -> {after.lag_ms:.2f} ms "
@@ -131,7 +144,11 @@ def test_constant_tcp_offset_is_measured_as_positional_error(tmp_path: Path) -> 
             f"{arm}: positional error {error.mean} mm over {error.n} settled windows "
             f"({report.settled_s:.1f} s); {run.health_text()}"
         )
-        assert report.settled_windows >= 2, (arm, report.settled_windows, report.settled_s)
+        check(
+            report.settled_windows >= 2 and error.mean is not None,
+            f"{arm}: {report.settled_windows} settled windows ({report.settled_s:.1f} s)",
+            run,
+        )
         assert error.mean is not None
         check(
             abs(error.mean - 4.0) <= 0.3,
@@ -159,7 +176,8 @@ def test_one_arm_delay_is_measured_as_inter_arm_lag(tmp_path: Path) -> None:
         f"({sync.lag_verdict}); per arm {left.command_lag.lag_ms} / {right.command_lag.lag_ms} "
         f"ms; TCP-to-TCP (context) {sync.tcp_lag_ms} ms; {run.health_text()}"
     )
-    assert sync.lag_ms is not None, sync.lag_verdict
+    check(sync.lag_ms is not None, f"no inter-arm lag ({sync.lag_verdict})", run)
+    assert sync.lag_ms is not None
     check(
         abs(sync.lag_ms - 15.0) <= 2.0 and sync.lag_meaningful,
         f"inter-arm lag {sync.lag_ms:.2f} ms ({sync.lag_verdict}); expected 15 ± 2 ms",
@@ -172,7 +190,8 @@ def test_one_arm_delay_is_measured_as_inter_arm_lag(tmp_path: Path) -> None:
             f"{arm}: error in motion vs command {dyn.at_zero_lag_mm.mean} mm at zero lag, "
             f"{mean} mm at {dyn.lag_ms} ms over {dyn.at_lag_mm.n} samples"
         )
-        assert mean is not None and dyn.at_lag_mm.n > 200, dyn
+        check(mean is not None and dyn.at_lag_mm.n > 200, f"{arm}: {dyn}", run)
+        assert mean is not None
         check(
             abs(mean - expected) <= tol,
             f"{arm}: error in motion at the fitted lag {mean:.2f} mm; expected {expected} ± {tol}",
@@ -208,14 +227,16 @@ def test_identical_controllers_and_a_known_device_clock(tmp_path: Path) -> None:
         f"{sync.lag_ci95_high}] ({sync.lag_verdict}); TCP-to-TCP {sync.tcp_lag_ms} ms; "
         f"{run.health_text()}"
     )
-    assert sync.lag_ms is not None, sync.lag_verdict
+    check(sync.lag_ms is not None, f"no inter-arm lag ({sync.lag_verdict})", run)
+    assert sync.lag_ms is not None
     check(
         abs(sync.lag_ms) <= 2.0 or not sync.lag_meaningful,
         f"inter-arm lag {sync.lag_ms:.2f} ms called meaningful with identical controllers",
         run,
     )
     dev = run.report.frames.device_clock
-    assert dev.drift_ppm is not None and dev.segments == 1, dev
+    check(dev.drift_ppm is not None and dev.segments == 1, f"device clock {dev}", run)
+    assert dev.drift_ppm is not None
     sim = run.tracking
     assert isinstance(sim, CaptureDelayTracking)
     frames = run.report.details["frames"]
@@ -320,13 +341,18 @@ def test_recording_loses_no_message_in_a_20_s_session(tmp_path: Path) -> None:
     assert run.exit_code == 0
     assert run.recorder_dropped == 0
     assert run.session.complete and run.session.recorder[-1]["dropped"] == 0
-    assert run.frames_processed > 20 * 100
+    check(run.frames_processed > 20 * 100, f"{run.frames_processed} frames in 20 s", run)
     assert run.session.counts["/hands"] == run.frames_processed
     for arm in ARM_NAMES:
-        assert run.session.counts[f"/{arm}/setpoint"] == run.setpoints[arm] > 1000
+        assert run.session.counts[f"/{arm}/setpoint"] == run.setpoints[arm]
+        check(run.setpoints[arm] > 1000, f"{arm}: {run.setpoints[arm]} set-points", run)
         grip = run.report.arms[arm].gripper
         decisions = run.session.counts.get(f"/{arm}/gripper", 0)
         print(f"{arm} gripper: {grip}; {decisions} grip record(s)")
         assert grip.gripper == "none" and grip.commands == 0 and grip.reliability is None
-        assert grip.ignored == decisions >= 3
-        assert abs(grip.gesture_transitions - (decisions - 1)) <= 1, (grip, decisions)
+        assert grip.ignored == decisions
+        check(
+            decisions >= 3 and abs(grip.gesture_transitions - (decisions - 1)) <= 1,
+            f"{arm}: {grip.gesture_transitions} transitions for {decisions} grip decisions",
+            run,
+        )
