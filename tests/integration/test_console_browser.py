@@ -28,7 +28,7 @@ import shutil
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -201,7 +201,7 @@ async def chromium() -> AsyncIterator[Browser]:
 
 
 async def open_console(browser: Browser, url: str) -> Page:
-    page = await browser.new_page(viewport=VIEWPORT)  # type: ignore[arg-type]
+    page = await browser.new_page(viewport=cast(Any, VIEWPORT))  # its TypedDict, or Any
     renice_browser()  # the new renderer too
     page.set_default_timeout(60_000)  # a loaded 2-core machine starves the browser
     await page.goto(url)
