@@ -19,7 +19,8 @@ logs its cycle lateness when it stops, and `SimHealth.realtime` says whether it 
 
 `CaptureDelayTracking` is the tracking simulator with a known device clock: its frame
 timestamps run ``drift_ppm`` fast and are stamped ``delay(t)`` before the frame's due time (a
-capture -> send delay that varies slowly between 0 and ``amplitude_ms``), with the injected
+capture -> send delay that is zero half of the time and rises slowly up to ``amplitude_ms``
+in the other half), with the injected
 delay of every frame kept in ``injected_us``. (The simulator has no such option of its own;
 this overrides its one stamping method, ``_service_us``.)
 """
@@ -207,11 +208,13 @@ class CaptureDelayTracking(TrackingSimulator):
     """The tracking simulator with a drifting device clock and a known capture delay.
 
     A frame due at ``t`` (host monotonic) is stamped ``epoch + (t − t0)(1 + drift) − delay``
-    with ``delay = amplitude (1 − cos 2π (t − t0) / period) / 2``: it varies between 0 and
-    ``amplitude_ms`` slowly enough (at most π·amplitude/period per second) that the stamps keep
-    increasing. ``injected_us`` maps every stamp it produced to its injected delay (µs),
-    ``due_ns`` to the frame's due time (host monotonic ns): the frame's true capture time on
-    the host clock is ``due_ns − injected_us``.
+    with ``delay = amplitude · max(0, sin 2π (t − t0) / period)²``: zero for half of every
+    period (so the fastest frames, which define the clock fit, are spread over the whole
+    session, as with a real device), up to ``amplitude_ms`` in the other half, and slow enough
+    (at most π·amplitude/period per second) that the stamps keep increasing. ``injected_us``
+    maps every stamp it produced to its injected delay (µs), ``due_ns`` to the frame's due time
+    (host monotonic ns): the frame's true capture time on the host clock is
+    ``due_ns − injected_us``.
     """
 
     def __init__(
@@ -231,8 +234,9 @@ class CaptureDelayTracking(TrackingSimulator):
 
     def _service_us(self, due_ns: int) -> int:
         since_s = (due_ns - self._epoch_ns) / 1e9
-        delay_us = self.amplitude_us * (1.0 - math.cos(2.0 * math.pi * since_s / self.period_s))
-        delay_us /= 2.0
+        delay_us = (
+            self.amplitude_us * max(0.0, math.sin(2.0 * math.pi * since_s / self.period_s)) ** 2
+        )
         stamp = super()._service_us(due_ns) + int(round(since_s * self.drift * 1e6 - delay_us))
         self.injected_us[stamp] = delay_us
         self.due_ns[stamp] = due_ns

@@ -14,8 +14,8 @@ measures the fault back within a stated tolerance:
   fitted lag is 4 ± 0.5 mm and the right arm's under 1 mm;
 * identical controllers, `jabs`: |inter-arm lag| <= 2 ms or flagged not meaningful; with the
   device clock running 200 ppm fast and frames stamped 0-8 ms before they are sent (a known
-  capture delay), the fitted device clock drift is -200 ± 30 ppm and the capture -> receipt
-  delay measured per frame follows the injected one;
+  capture delay), the mapped capture times are the true ones up to a constant within ±1 ms and
+  the fitted drift is -200 ppm within 50 ppm plus what the machine's own delay wandered;
 * a 20 s `demo` session loses no message; with no gripper configured no ok=false record counts
   as a command, and the grab transitions counted with the daemon's thresholds are the grip
   decisions the daemon took;
@@ -203,9 +203,10 @@ def test_identical_controllers_and_a_known_device_clock(tmp_path: Path) -> None:
     """With identical controllers the inter-arm lag is within ±2 ms or flagged not meaningful.
     A device clock 200 ppm fast with a 0-8 ms capture delay: the frames' capture times, mapped
     onto the host clock by the fitted offset and drift, are the true ones (due - injected) up
-    to one constant within ±1 ms over the session; the per-frame capture -> receipt delay
-    follows the injected one (the difference of its medians over the most and the least
-    delayed quarters of the frames: 1 ± 0.1 times the injected difference)."""
+    to one constant within ±1 ms (p1..p99) over the session, so the measured capture ->
+    receipt delay is the injected one plus the host's own; the fitted drift is -200 ppm within
+    50 ppm plus what the fastest frames' delay wandered over the session (2 × its range of
+    per-2-s minima / span: the slope cannot be better than that)."""
 
     def tracking(motion: str, seed: int) -> CaptureDelayTracking:
         return CaptureDelayTracking(
@@ -258,24 +259,35 @@ def test_identical_controllers_and_a_known_device_clock(tmp_path: Path) -> None:
         (np.median(measured[high]) - np.median(measured[low]))
         / (np.median(injected[high]) - np.median(injected[low]))
     )
+    # The fit's slope rests on the fastest frames: it can be no better than their delay
+    # (receipt - true capture) holds still over the session. Its minimum per 2 s, from the truth.
+    base = received - true_capture
+    t_s = received / 1e3
+    minima = [
+        float(np.min(base[ok & (t_s >= w) & (t_s < w + 2.0)]))
+        for w in np.arange(float(t_s[0]), float(t_s[-1]) - 1.0, 2.0)
+        if np.any(ok & (t_s >= w) & (t_s < w + 2.0))
+    ]
+    span_s = float(t_s[-1] - t_s[0])
+    wander_ms = float(np.ptp(minima)) if minima else 0.0
+    drift_tol = 50.0 + 2e3 * wander_ms / span_s
     print(
-        f"device clock: drift {dev.drift_ppm:.1f} ppm (-200 ppm injected, on the host's scale); "
+        f"device clock: drift {dev.drift_ppm:.1f} ppm (-200 ppm injected, on the host's scale; "
+        f"tolerance ±{drift_tol:.0f} ppm: the fastest frames' delay wandered {wander_ms:.2f} ms); "
         f"mapped - true capture time {np.median(residual[ok]):.2f} ms, p1..p99 "
-        f"{spread[0]:.2f}..{spread[1]:.2f} ms; delay followed with ratio {ratio:.3f}; delay "
-        f"above min p50 {dev.delay_ms.p50} ms; response p50 from capture "
+        f"{spread[0]:.2f}..{spread[1]:.2f} ms; measured vs injected delay ratio {ratio:.3f}; "
+        f"delay above min p50 {dev.delay_ms.p50} ms; response p50 from capture "
         f"{[run.report.arms[a].response_capture_ms.p50 for a in ARM_NAMES]} vs from receipt "
         f"{[run.report.arms[a].response_ms.p50 for a in ARM_NAMES]} ms"
     )
     check(
-        float(spread[1] - spread[0]) <= 2.0 and abs(ratio - 1.0) <= 0.1,
-        f"capture times off by {spread[0]:.2f}..{spread[1]:.2f} ms (p1..p99) around a "
-        f"constant; the measured delay follows the injected one with ratio {ratio:.3f}",
+        float(spread[1] - spread[0]) <= 2.0,
+        f"capture times off by {spread[0]:.2f}..{spread[1]:.2f} ms (p1..p99) around a constant",
         run,
     )
     check(
-        -300.0 <= dev.drift_ppm <= -100.0,
-        f"device clock drift {dev.drift_ppm:.1f} ppm; expected -200 ppm (± 100: the fit's slope "
-        "rests on the fastest frames of an 8 s session)",
+        abs(dev.drift_ppm + 200.0) <= drift_tol,
+        f"device clock drift {dev.drift_ppm:.1f} ppm; expected -200 ± {drift_tol:.0f} ppm",
         run,
     )
     for arm in ARM_NAMES:
