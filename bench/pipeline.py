@@ -467,8 +467,10 @@ async def main():
         from websockets.asyncio.client import connect
     print("ready", flush=True)
     async def consume(ws):
-        async for _ in ws:
-            pass
+        async for message in ws:  # acknowledge each state, as the page does
+            data = json.loads(message)
+            if data.get("type") == "state":
+                await ws.send(json.dumps({"type": "ack", "seq": data.get("seq")}))
     while line := await reader.readline():
         cmd = line.decode().strip()
         if cmd == "open" and mode == "chromium":

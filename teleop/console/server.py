@@ -10,6 +10,9 @@ server -> page
     ``{"type": "auth", "ok": bool, "message": str}``,
     ``{"type": "reply", "id": n, "cmd": str, "ok": bool, "state": str | None, "message": str}``.
 page -> server
+    ``{"type": "ack", "seq": n}`` for each state taken (at most `MAX_IN_FLIGHT` states are
+    unacknowledged: a page that falls behind gets the newest state when it is ready, never a
+    backlog),
     ``{"type": "auth", "token": str}``,
     ``{"type": "cmd", "id": n, "cmd": "halt" | "resume" | "reset" | "gain" | "session_start"
     | "session_stop", "value": float}`` (``value`` for ``gain`` only),
@@ -34,7 +37,8 @@ Who may do what:
 Never in the control path: the state is built by one task (`_broadcast`) at most
 ``update_rate_hz`` times a second and only while a page is open, serialised once for all
 pages, and handed to each page's sender task through a one-slot box (newest wins; what a slow
-page could not take is counted in ``frames_dropped``). Nothing on the loop ever awaits a page.
+page could not take is counted in ``frames_dropped``) that is sent once the page has
+acknowledged all but one of the states before it. Nothing on the loop ever awaits a page.
 """
 
 from __future__ import annotations
@@ -95,6 +99,10 @@ COMMAND_TIMEOUT_S = 5.0
 SEND_TIMEOUT_S = 2.0  # a page that takes no frame for this long is closed
 AUTH_WINDOW_S = 60.0
 REPLY_QUEUE = 16  # replies waiting for a page (more: the oldest go)
+# States a page may have unacknowledged. A browser reads its socket eagerly and queues what
+# its page has not handled yet, without bound, so TCP never pushes back on a starved page;
+# the acknowledgement does, and such a page gets the newest state when it is ready for one.
+MAX_IN_FLIGHT = 2
 
 CommandHandler = Callable[[str, Mapping[str, Any]], Awaitable[Mapping[str, Any]]]
 
@@ -157,6 +165,12 @@ class _Page:
         self.ready = asyncio.Event()
         self.dropped = 0
         self.closing: tuple[int, str] | None = None  # close after the pending replies
+        self.in_flight = 0  # states sent and not yet acknowledged
+
+    def acknowledge(self) -> None:
+        """The page has taken a state: it may have the next one."""
+        self.in_flight = max(0, self.in_flight - 1)
+        self.ready.set()
 
     def offer_state(self, data: str) -> bool:
         """Put the newest state in the box; False when it replaced one never sent."""
@@ -170,7 +184,8 @@ class _Page:
         self.ready.set()
 
     async def run_sender(self, stats: ConsoleStats) -> None:
-        """Send replies first, then the newest state; ends when the connection does."""
+        """Send replies first, then the newest state if fewer than `MAX_IN_FLIGHT` are
+        unacknowledged; ends when the connection does."""
         ws = self.ws
         try:
             while True:
@@ -182,8 +197,9 @@ class _Page:
                 if self.closing is not None:
                     await ws.close(*self.closing)
                     return
-                data, self.state = self.state, None
-                if data is not None:
+                if self.state is not None and self.in_flight < MAX_IN_FLIGHT:
+                    data, self.state = self.state, None
+                    self.in_flight += 1
                     async with asyncio.timeout(SEND_TIMEOUT_S):
                         await ws.send(data)
                     stats.frames_sent += 1
@@ -482,6 +498,9 @@ class ConsoleServer:
             return self._authorize(page, data.get("token"))
         if kind == "cmd":
             return await self._run_command(page, data)
+        if kind == "ack":
+            page.acknowledge()
+            return None
         if kind == "lag":
             p99 = data.get("p99")
             if isinstance(p99, int | float) and math.isfinite(p99) and 0 <= p99 < 1e7:

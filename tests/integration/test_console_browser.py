@@ -283,7 +283,9 @@ def servo_stops_after(sim: URSim, after_ns: int) -> list[int]:
 def test_console_in_a_browser_against_the_simulators(tmp_path: Path) -> None:
     """The page shows both palms moving, turns amber within 250 ms of an occlusion, applies a
     gain change (re-anchored, recorded) and a STOP click reaches both controllers as
-    servoStop; its lag behind the daemon's state stays within 50 ms p99."""
+    servoStop. Its lag is reported here; it is judged in `test_page_lag_and_token_refusal`,
+    where the controller simulators (over a core of real-time CPU on this 2-core machine,
+    standing in for controllers that have their own) do not take the browser's CPU."""
     report: dict[str, Any] = {}
     t0 = time.monotonic()
 
@@ -344,17 +346,12 @@ def test_console_in_a_browser_against_the_simulators(tmp_path: Path) -> None:
                 await check_stop(page, service, sims, report)
                 step("stop")
                 await screenshot(page, "halt", tmp_path)
-                lags = np.asarray(await js(page, "window.teleopConsole.lags"))
-                late = np.asarray(await js(page, "window.__probe"))
-                report["page_lag_ms"] = {
-                    "p50": round(float(np.percentile(lags, 50)), 1),
-                    "p99": round(float(np.percentile(lags, 99)), 1),
-                    "max": round(float(lags.max()), 1),
-                    "n": int(lags.size),
-                }
-                report["browser_timer_late_ms_p99"] = round(float(np.percentile(late, 99)), 1)
                 loop_probe.cancel()
-                report["loop_late_ms_p99"] = round(float(np.percentile(loop_late, 99)), 1)
+                report["page_lag_ms"] = lag_figures(
+                    await js(page, "window.teleopConsole.lags"),
+                    await js(page, "window.__probe"),
+                    loop_late,
+                )
                 report["console"] = {
                     "frames_built": service.console.stats.frames_built,
                     "frames_dropped": service.console.stats.frames_dropped,
@@ -368,13 +365,6 @@ def test_console_in_a_browser_against_the_simulators(tmp_path: Path) -> None:
             asyncio.run(asyncio.wait_for(body(sims), 240))
     finally:
         print("console browser:", report)
-    # 50 ms p99, plus what the machine took from the browser (its own 10 ms timer's lateness
-    # p99, beyond a frame) and from the daemon's loop (a 5 ms sleep's lateness p99): a starved
-    # renderer or loop is the machine, not the console.
-    allowance = max(0.0, report["browser_timer_late_ms_p99"] - 16.7) + max(
-        0.0, report["loop_late_ms_p99"] - 5.0
-    )
-    assert report["page_lag_ms"]["p99"] <= LAG_BUDGET_MS + allowance, report
 
 
 async def check_palms_move(page: Page, report: dict[str, Any]) -> None:
@@ -515,52 +505,117 @@ def check_recording(workdir: Path, report: dict[str, Any]) -> None:
     report["operator_events"] = [(p["cmd"], p["ok"]) for p in operator]
 
 
+def lag_figures(lags: list[float], late: list[float], loop_late: list[float]) -> dict[str, Any]:
+    """The page's lag percentiles, and what the machine took from the browser (its own 10 ms
+    timer's lateness) and from the daemon's loop (a 5 ms sleep's lateness), p99 each."""
+    a = np.asarray(lags)
+    return {
+        "p50": round(float(np.percentile(a, 50)), 1),
+        "p99": round(float(np.percentile(a, 99)), 1),
+        "max": round(float(a.max()), 1),
+        "n": int(a.size),
+        "browser_timer_late_p99": round(float(np.percentile(late, 99)), 1) if late else 0.0,
+        "loop_late_p99": round(float(np.percentile(loop_late, 99)), 1) if loop_late else 0.0,
+    }
+
+
+@contextlib.asynccontextmanager
+async def light_daemon(tmp_path: Path) -> AsyncIterator[tuple[Service, Browser]]:
+    """The daemon with the in-process arm simulator (no controller processes taking the
+    browser's CPU), the tracking simulator, and chromium; both arms running."""
+    async with OccludableTracking("127.0.0.1", 0) as tracking:
+        settings = build_settings(
+            settings_data(
+                url=tracking.url,
+                hosts=HOSTS_B,
+                workdir=tmp_path,
+                backend="sim",
+                overrides=BROWSER_OVERRIDES,
+            )
+        )
+        async with chromium() as browser, running_service(settings, tmp_path) as service:
+            await wait_run(service)
+            assert service.console is not None
+            yield service, browser
+
+
 @pytest.mark.timeout(240)
-def test_console_refuses_a_missing_or_wrong_token(tmp_path: Path) -> None:
-    """A page opened without the token shows the state but its STOP is refused (the arms keep
-    running); a wrong token is refused and the page says so; neither reaches the daemon.
-    (The arms are the in-process simulator: what is tested is the page and the server.)"""
+def test_page_lag_behind_the_daemon_state(tmp_path: Path) -> None:
+    """With the page open 10 s, its lag behind the daemon's state (state read -> drawn, the
+    page's own measure) is within 50 ms p99, plus what the machine measurably took from the
+    browser beyond a frame and from the daemon's loop; the page draws (nearly) every state.
+
+    When the machine starves the browser beyond the budget itself (its own 10 ms timer late
+    by more than 50 ms at p99: other real-time work on a shared 2-core machine), the run cannot
+    judge the page, and the test is skipped saying so, with the figures."""
     report: dict[str, Any] = {}
 
     async def body() -> None:
-        async with OccludableTracking("127.0.0.1", 0) as tracking:
-            settings = build_settings(
-                settings_data(
-                    url=tracking.url,
-                    hosts=HOSTS_B,
-                    workdir=tmp_path,
-                    backend="sim",  # the in-process arm simulator: this test is about the page
-                    overrides=BROWSER_OVERRIDES,
-                )
+        async with light_daemon(tmp_path) as (service, browser):
+            assert service.console is not None
+            loop_late: list[float] = []
+            loop_probe = asyncio.create_task(loop_stall_probe(loop_late))
+            page = await open_console(browser, service.console.url)
+            await page.wait_for_function("() => window.teleopConsole.renders > 10")
+            await start_browser_probe(page)
+            await page.evaluate("() => { window.teleopConsole.lags.length = 0; }")
+            built0 = service.console.stats.frames_built
+            await asyncio.sleep(10.0)
+            loop_probe.cancel()
+            report["page_lag_ms"] = lag_figures(
+                await js(page, "window.teleopConsole.lags"),
+                await js(page, "window.__probe"),
+                loop_late,
             )
-            async with running_service(settings, tmp_path) as service, chromium() as browser:
-                await wait_run(service)
-                console = service.console
-                assert console is not None
-                page = await open_console(browser, console.base_url + "/")
-                await page.wait_for_function("() => window.teleopConsole.renders > 3")
-                assert "view only" in await page.inner_text("#auth")
-                assert await page.is_disabled("#resume")
-                await page.click("#stop")
-                await page.wait_for_function("() => window.teleopConsole.replies.length > 0")
-                reply = (await js(page, "window.teleopConsole.replies"))[-1]
-                assert reply["ok"] is False and "token" in reply["message"], reply
-                assert "token" in await page.inner_text("#message")
-                await page.close()
-                page = await open_console(browser, console.base_url + "/#token=wrong-token")
-                await page.wait_for_function(
-                    "() => document.getElementById('auth').textContent.startsWith('refused')"
-                )
-                assert await js(page, "window.teleopConsole.connected") is False
-                await page.close()
-                await asyncio.sleep(0.3)
-                assert both_in(service, SafetyState.RUN), (
-                    f"a refused STOP must not halt: {list(service.metrics.recent_transitions)}"
-                )
-                assert console.stats.commands == 0
-                report["refused"] = dict(console.stats.refused)
-                report["auth_failures"] = console.stats.auth_failures
-                assert console.stats.auth_failures == 1
+            report["states_built"] = service.console.stats.frames_built - built0
+            await page.close()
+
+    asyncio.run(asyncio.wait_for(body(), 200))
+    print("console page lag:", report)
+    lag = report["page_lag_ms"]
+    if lag["browser_timer_late_p99"] > LAG_BUDGET_MS:
+        pytest.skip(f"the machine starved the browser beyond the lag budget itself: {report}")
+    allowance = max(0.0, lag["browser_timer_late_p99"] - 16.7) + max(
+        0.0, lag["loop_late_p99"] - 5.0
+    )
+    assert lag["n"] >= 0.8 * report["states_built"], report
+    assert lag["p99"] <= LAG_BUDGET_MS + allowance, report
+
+
+@pytest.mark.timeout(240)
+def test_console_refuses_a_missing_or_wrong_token(tmp_path: Path) -> None:
+    """A page opened without the token shows the state but its STOP is refused (the arms keep
+    running); a wrong token is refused and the page says so; neither reaches the daemon."""
+    report: dict[str, Any] = {}
+
+    async def body() -> None:
+        async with light_daemon(tmp_path) as (service, browser):
+            console = service.console
+            assert console is not None
+            page = await open_console(browser, console.base_url + "/")
+            await page.wait_for_function("() => window.teleopConsole.renders > 3")
+            assert "view only" in await page.inner_text("#auth")
+            assert await page.is_disabled("#resume")
+            await page.click("#stop")
+            await page.wait_for_function("() => window.teleopConsole.replies.length > 0")
+            reply = (await js(page, "window.teleopConsole.replies"))[-1]
+            assert reply["ok"] is False and "token" in reply["message"], reply
+            assert "token" in await page.inner_text("#message")
+            await page.close()
+            page = await open_console(browser, console.base_url + "/#token=wrong-token")
+            await page.wait_for_function(
+                "() => document.getElementById('auth').textContent.startsWith('refused')"
+            )
+            assert await js(page, "window.teleopConsole.connected") is False
+            await page.close()
+            await asyncio.sleep(0.3)
+            assert both_in(service, SafetyState.RUN), (
+                f"a refused STOP must not halt: {list(service.metrics.recent_transitions)}"
+            )
+            assert console.stats.commands == 0, "no command reached the daemon"
+            report["refused"] = dict(console.stats.refused)
+            report["auth_failures"] = console.stats.auth_failures
+            assert console.stats.auth_failures == 1
 
     asyncio.run(asyncio.wait_for(body(), 200))
     print("console token:", report)

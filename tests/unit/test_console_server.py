@@ -9,6 +9,7 @@ tests/integration/test_console_e2e.py and test_console_browser.py.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import stat
@@ -22,7 +23,7 @@ import pytest
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
-from teleop.console.server import SEND_TIMEOUT_S, ConsoleServer, TokenBucket
+from teleop.console.server import MAX_IN_FLIGHT, SEND_TIMEOUT_S, ConsoleServer, TokenBucket
 from teleop.console.token import token_path
 from teleop.settings import ConsoleSettings
 
@@ -112,10 +113,13 @@ def origin(server: ConsoleServer) -> str:
 
 
 async def recv_type(ws: ClientConnection, kind: str, timeout_s: float = 5.0) -> dict[str, Any]:
-    """The next message of ``kind`` (state messages in between are skipped)."""
+    """The next message of ``kind`` (state messages in between are acknowledged, as the page
+    does, and skipped)."""
     async with asyncio.timeout(timeout_s):
         while True:
             message: dict[str, Any] = json.loads(await ws.recv())
+            if message.get("type") == "state":
+                await ws.send(json.dumps({"type": "ack", "seq": message.get("n")}))
             if message.get("type") == kind:
                 return message
 
@@ -293,9 +297,9 @@ def test_commands_http_requests_and_pages_are_rate_limited() -> None:
 
 
 def test_a_page_that_does_not_read_never_holds_up_the_others() -> None:
-    """A page that stops reading gets no backlog: its one-slot box is overwritten (the drops
-    counted), it is closed once a send has waited SEND_TIMEOUT_S, and the other page gets the
-    state at the update rate all along."""
+    """A page that stops reading gets no backlog: it has at most MAX_IN_FLIGHT states it never
+    acknowledged, its one-slot box is overwritten (the drops counted), and the other page gets
+    the state at the update rate all along."""
 
     async def body() -> None:
         async with console(pad_bytes=64 * 1024, update_rate_hz=50) as (server, _):
@@ -310,14 +314,39 @@ def test_a_page_that_does_not_read_never_holds_up_the_others() -> None:
                 states = 0
                 while time.monotonic() - start < SEND_TIMEOUT_S + 1.5:
                     message = json.loads(await asyncio.wait_for(fast.recv(), 5.0))
-                    states += message.get("type") == "state"
+                    if message.get("type") == "state":
+                        states += 1
+                        await fast.send(json.dumps({"type": "ack", "seq": message["n"]}))
                 built = server.stats.frames_built - built
             slow.transport.abort()
             # The fast page got (nearly) every state the server built meanwhile, however many
             # the machine let it build: nothing waited for the slow page.
             assert states >= 0.8 * built - 2 and built > 10, (states, built)
             assert server.stats.frames_dropped > 0, server.stats
-            assert server.stats.refused.get("slow_page") == 1, server.stats
+
+    asyncio.run(body())
+
+
+def test_a_page_that_does_not_acknowledge_gets_no_backlog() -> None:
+    """A page gets at most MAX_IN_FLIGHT states it has not acknowledged (a browser queues
+    whatever arrives, so only this keeps a starved page from falling seconds behind); after
+    an acknowledgement it gets the newest state, not the ones it missed."""
+
+    async def body() -> None:
+        async with console(update_rate_hz=50) as (server, backend):
+            async with connect(ws_url(server), origin=origin(server)) as ws:  # type: ignore[arg-type]
+                await recv_type(ws, "config")
+                states: list[dict[str, Any]] = []
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(0.6):
+                        while True:
+                            states.append(json.loads(await ws.recv()))
+                assert len(states) == MAX_IN_FLIGHT, [m.get("n") for m in states]
+                built = backend.builds
+                await ws.send(json.dumps({"type": "ack", "seq": states[0]["n"]}))
+                newest = json.loads(await asyncio.wait_for(ws.recv(), 5.0))
+                assert newest["n"] >= built - 1 > states[-1]["n"] + 10, (newest["n"], built)
+            assert server.stats.frames_dropped > 10
 
     asyncio.run(body())
 

@@ -108,6 +108,7 @@
         updateButtons();
         break;
       case "state":
+        send({ type: "ack", seq: message.seq }); // the server sends the next one after this
         api.last = message;
         api.states += 1;
         pushHistory(message);
