@@ -645,8 +645,10 @@ class Service:
     def _grip(self, arm: ArmName, command: str, gesture_ns: int) -> None:
         gripper = self._grippers.get(arm)
         pool = self._grip_pools.get(arm)
+        if gripper is None:
+            return  # gripper = "none" (or the in-process arm): nothing commanded, nothing recorded
         self.metrics.grip_commands += 1
-        if gripper is None or pool is None:
+        if pool is None:  # configured but not running: recorded as a command that failed
             if self.recorder is not None:
                 self.recorder.record(
                     f"/{arm}/gripper",
