@@ -227,6 +227,7 @@ async def start_console(service: Service) -> ConsoleServer | None:
         config=builder.static_config,
         command=command,
         quiet_delay_s=builder.quiet_delay_s,
+        changes=lambda: service.metrics.transitions,
         token_file=token_path(service.control_path),
     )
     try:

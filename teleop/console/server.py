@@ -34,8 +34,9 @@ Who may do what:
 - Responses carry a strict Content-Security-Policy (only this origin's script, style and
   WebSocket), ``X-Frame-Options: DENY``, ``nosniff``, ``no-referrer`` and ``no-store``.
 
-Never in the control path: the state is built by one task (`_broadcast`) at most
-``update_rate_hz`` times a second and only while a page is open, serialised once for all
+Never in the control path: the state is built by one task (`_broadcast`) at
+``update_rate_hz`` (and at once after a safety transition, which it looks for every 5 ms: a
+counter read) and only while a page is open, serialised once for all
 pages, and handed to each page's sender task through a one-slot box (newest wins; what a slow
 page could not take is counted in ``frames_dropped``) that is sent once the page has
 acknowledged all but one of the states before it. Nothing on the loop ever awaits a page.
@@ -103,6 +104,7 @@ REPLY_QUEUE = 16  # replies waiting for a page (more: the oldest go)
 # its page has not handled yet, without bound, so TCP never pushes back on a starved page;
 # the acknowledgement does, and such a page gets the newest state when it is ready for one.
 MAX_IN_FLIGHT = 2
+URGENT_POLL_S = 0.005  # how often the broadcaster looks for a safety transition between ticks
 
 CommandHandler = Callable[[str, Mapping[str, Any]], Awaitable[Mapping[str, Any]]]
 
@@ -241,8 +243,9 @@ class ConsoleServer:
     ``snapshot()`` builds one state message, ``config()`` the page's static configuration;
     ``command(cmd, args)`` runs a control action and returns ``ok``, ``state`` and
     ``message`` (the service's operator-command path); ``quiet_delay_s()``, if given, says
-    how long to wait before building so that no tracking frame waits for it. All are called
-    on the loop.
+    how long to wait before building so that no tracking frame waits for it; ``changes()``,
+    if given, is a counter of safety transitions: when it moves, the state goes out at once
+    instead of at the next tick. All are called on the loop.
     """
 
     def __init__(
@@ -253,6 +256,7 @@ class ConsoleServer:
         config: Callable[[], dict[str, Any]],
         command: CommandHandler,
         quiet_delay_s: Callable[[], float] | None = None,
+        changes: Callable[[], int] | None = None,
         token_file: Path | None = None,
         token: str | None = None,
         clock: Callable[[], float] = time.monotonic,
@@ -262,6 +266,7 @@ class ConsoleServer:
         self._config = config
         self._command = command
         self._quiet_delay_s = quiet_delay_s
+        self._changes = changes
         self.token_file = token_file
         self.token = token or new_token()
         self._clock = clock
@@ -585,6 +590,21 @@ class ConsoleServer:
 
     # -- broadcast -----------------------------------------------------------------------
 
+    async def _wait_until(self, due: float, loop: asyncio.AbstractEventLoop) -> bool:
+        """Sleep until ``due``, looking every `URGENT_POLL_S` whether ``changes()`` moved (a
+        safety transition: the page is told at once rather than at the next tick); True when
+        it did."""
+        changes = self._changes
+        if changes is None:
+            await asyncio.sleep(max(0.0, due - loop.time()))
+            return False
+        seen = changes()
+        while (left := due - loop.time()) > 0:
+            await asyncio.sleep(min(left, URGENT_POLL_S))
+            if changes() != seen:
+                return True
+        return False
+
     async def _broadcast(self) -> None:
         """Build and hand out the state at ``update_rate_hz`` while a page is open. Ends
         only by cancellation; a failing snapshot is logged (once a second at most) and
@@ -602,10 +622,12 @@ class ConsoleServer:
             if delay < -period:  # fell behind (a stalled loop): do not burst
                 due = loop.time() + period
                 delay = period
-            await asyncio.sleep(max(0.0, delay))
+            urgent = await self._wait_until(due, loop)
             if not self._pages:
                 continue
-            if self._quiet_delay_s is not None:
+            if urgent:
+                due = loop.time()  # the regular pace resumes from here
+            elif self._quiet_delay_s is not None:
                 # Between two tracking frames, never while one waits (one wait at most:
                 # the page's lag stays bounded by a frame period).
                 quiet = min(self._quiet_delay_s(), period / 2)

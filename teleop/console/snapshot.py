@@ -221,6 +221,7 @@ class SnapshotBuilder:
         state = str(wd["state"])
         cause = str(wd["cause"])
         hand = frame.hand(arm) if frame is not None else None
+        palm_age_ms = None if frame is None else (now_ns - frame.received_ns) / 1e6
         telemetry = engine.telemetry[arm]
         target = engine.last_target[arm]
         mapped = output.targets.get(arm) if output is not None else None
@@ -238,6 +239,9 @@ class SnapshotBuilder:
             if wd.get("safety_mode") is None
             else safety_mode_name(int(wd["safety_mode"])),
             "palm": _vec(hand.palm_position, 1) if hand is not None else None,
+            # How old the frame the palm comes from is: the page shows a palm older than the
+            # occlusion timeout as last seen, not as tracked.
+            "palm_age_ms": _r(palm_age_ms, 1) if hand is not None else None,
             "grab": _r(hand.grab_strength, 2) if hand is not None else None,
             "hand_age_ms": None if hand_age is None else _r(hand_age * 1e3, 1),
             "target": _vec(target[:3], 4) if target is not None else None,

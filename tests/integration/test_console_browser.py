@@ -67,7 +67,7 @@ CHROMIUM_ARGS = [
 ]
 HOSTS: dict[ArmName, str] = {"left": "127.0.0.151", "right": "127.0.0.152"}
 HOSTS_B: dict[ArmName, str] = {"left": "127.0.0.153", "right": "127.0.0.154"}
-VIEWPORT = {"width": 1360, "height": 960}
+VIEWPORT = {"width": 1360, "height": 1080}
 BROWSER_OVERRIDES: dict[str, Any] = {"console": {"port": 0}}
 # The browser's processes get this nice value (a larger CPU share than other normal-priority
 # work; the daemon and the simulators stay above it at their real-time priorities), so that on
@@ -215,7 +215,7 @@ async def js(page: Page, expression: str) -> Any:
 async def screenshot(page: Page, name: str, workdir: Path) -> None:
     """``console-<name>.png`` in the test's directory and, when set, the screenshot dir."""
     path = workdir / f"console-{name}.png"
-    await page.screenshot(path=str(path))
+    await page.screenshot(path=str(path), full_page=True)
     target = os.environ.get("TELEOP_CONSOLE_SCREENSHOTS")
     if target:
         os.makedirs(target, exist_ok=True)
@@ -223,8 +223,9 @@ async def screenshot(page: Page, name: str, workdir: Path) -> None:
 
 
 async def watch_badges(page: Page, state: str) -> None:
-    """Install a MutationObserver that notes the wall ms at which both badges show ``state``
-    (call before causing the change; `badges_changed` waits for it)."""
+    """Install a MutationObserver that notes the wall ms at which both badges show ``state``,
+    and the wall ms at which the daemon read the state then drawn (call before causing the
+    change; `badges_changed` waits for them)."""
     await page.evaluate(
         """(state) => {
             window.__badges = new Promise((resolve) => {
@@ -233,7 +234,8 @@ async def watch_badges(page: Page, state: str) -> None:
                 const observer = new MutationObserver(() => {
                     if (done()) {
                         observer.disconnect();
-                        resolve(performance.timeOrigin + performance.now());
+                        resolve([performance.timeOrigin + performance.now(),
+                                 window.teleopConsole.last.t]);
                     }
                 });
                 for (const arm of ["left", "right"]) {
@@ -245,10 +247,10 @@ async def watch_badges(page: Page, state: str) -> None:
     )
 
 
-async def badges_changed(page: Page) -> float:
-    """The wall ms noted by `watch_badges`."""
-    value: float = await page.evaluate("() => window.__badges")
-    return value
+async def badges_changed(page: Page) -> tuple[float, float]:
+    """``(drawn, read)``: the wall ms noted by `watch_badges`."""
+    drawn, read = await page.evaluate("() => window.__badges")
+    return float(drawn), float(read)
 
 
 async def start_browser_probe(page: Page) -> None:
@@ -401,7 +403,7 @@ async def check_occlusion(
     assert last_frame is not None
     last_ns = last_frame.received_ns
     try:
-        badge_wall_ms = await asyncio.wait_for(badges_changed(page), 60.0)
+        badge_wall_ms, read_wall_ms = await asyncio.wait_for(badges_changed(page), 60.0)
     except TimeoutError:
         seen = await js(
             page,
@@ -419,6 +421,10 @@ async def check_occlusion(
     offset = wall_offset_ns()
     badge_ns = badge_wall_ms * 1e6 - offset
     freeze_ms = (badge_ns - last_ns) / 1e6
+    # The daemon's and the console's part: the last frame -> the state that says FREEZE read
+    # for the page; the rest is the browser's (that state -> drawn).
+    daemon_ms = (read_wall_ms * 1e6 - offset - last_ns) / 1e6
+    render_ms = badge_wall_ms - read_wall_ms
     transitions = [
         e for e in service.metrics.recent_transitions if "-> FREEZE" in e and "no valid frame" in e
     ]
@@ -426,6 +432,8 @@ async def check_occlusion(
     stall_ms = max(stalls) if stalls else 0.0
     browser_ms = max(browser_late) if browser_late else 0.0
     report["occlusion_to_amber_ms"] = round(freeze_ms, 1)
+    report["  of which last frame -> FREEZE state read for the page"] = round(daemon_ms, 1)
+    report["  of which that state -> drawn (the browser)"] = round(render_ms, 1)
     report["loop_stall_ms_max_during_occlusion"] = round(stall_ms, 1)
     report["browser_timer_late_ms_max_during_occlusion"] = round(browser_ms, 1)
     badges = [await page.get_attribute(f"#badge-{arm}", "data-state") for arm in ARM_NAMES]
@@ -433,9 +441,16 @@ async def check_occlusion(
     causes = [await page.inner_text(f"#cause-{arm}") for arm in ARM_NAMES]
     assert all("no valid frame" in c for c in causes), causes
     assert "sensor" in await page.inner_text("#howto-left")
-    # 250 ms, unless the machine itself stalled the daemon's loop or starved the browser
-    # meanwhile (then by what it did: each is measured, not assumed).
-    allowance = max(0.0, stall_ms - 10.0) + max(0.0, browser_ms - 20.0)
+    palms = [await page.inner_text(f"#palm-{arm}") for arm in ARM_NAMES]
+    assert all(p.startswith("not in view (last seen") for p in palms), palms
+    # 250 ms from the last frame to amber on the page: 200 ms of occlusion timeout, then at
+    # most a state period and the drawing. What the machine took beyond that is allowed, as
+    # measured: the daemon's loop stalls, and the browser's delay of this very frame beyond
+    # its frame budget (LAG_BUDGET_MS) when its own timer shows it was starved.
+    allowance = max(0.0, stall_ms - 10.0)
+    if browser_ms > 20.0:
+        allowance += max(0.0, render_ms - LAG_BUDGET_MS)
+    assert daemon_ms <= FREEZE_BUDGET_MS - 16.7 + allowance, report
     assert freeze_ms <= FREEZE_BUDGET_MS + allowance, report
 
 

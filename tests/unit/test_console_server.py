@@ -37,6 +37,7 @@ class Backend:
         self.commands: list[tuple[str, dict[str, Any]]] = []
         self.builds = 0
         self.pad = "x" * pad_bytes
+        self.transitions = 0  # what the service's metrics.transitions is to the server
 
     def snapshot(self) -> dict[str, Any]:
         self.builds += 1
@@ -62,6 +63,7 @@ async def console(
         snapshot=backend.snapshot,
         config=backend.config,
         command=backend.command,
+        changes=lambda: backend.transitions,
         token_file=token_path(tmp / "teleop.sock") if tmp is not None else None,
         token=TOKEN,
     )
@@ -347,6 +349,25 @@ def test_a_page_that_does_not_acknowledge_gets_no_backlog() -> None:
                 newest = json.loads(await asyncio.wait_for(ws.recv(), 5.0))
                 assert newest["n"] >= built - 1 > states[-1]["n"] + 10, (newest["n"], built)
             assert server.stats.frames_dropped > 10
+
+    asyncio.run(body())
+
+
+def test_a_safety_transition_goes_out_at_once() -> None:
+    """Between two ticks, a safety transition (the changes counter moving) sends the state
+    within a few poll periods, not at the next tick."""
+
+    async def body() -> None:
+        async with console(update_rate_hz=1) as (server, backend):
+            async with connect(ws_url(server), origin=origin(server)) as ws:  # type: ignore[arg-type]
+                await recv_type(ws, "state", timeout_s=5.0)  # in step with the 1 s ticks
+                await asyncio.sleep(0.2)
+                changed = time.monotonic()
+                backend.transitions += 1
+                await recv_type(ws, "state", timeout_s=5.0)
+                took = time.monotonic() - changed
+            # a tick would have come 0.8 s later; allow the machine some load
+            assert took < 0.4, f"the state took {took:.3f} s after the transition"
 
     asyncio.run(body())
 

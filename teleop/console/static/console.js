@@ -415,9 +415,15 @@
       const palm = s.arms[arm].palm;
       if (!palm) continue;
       const grab = s.arms[arm].grab || 0;
-      dot(top, palm[0], -palm[2], COLOURS[arm], 6 + 4 * grab, true);
-      dot(side, palm[2], palm[1], COLOURS[arm], 6 + 4 * grab, true);
+      const tracked = !palmStale(s.arms[arm]); // else drawn hollow: where it was last seen
+      dot(top, palm[0], -palm[2], COLOURS[arm], 6 + 4 * grab, tracked);
+      dot(side, palm[2], palm[1], COLOURS[arm], 6 + 4 * grab, tracked);
     }
+  }
+
+  function palmStale(a) {
+    const limit = api.config ? api.config.occlusion_timeout_ms : 200;
+    return a.palm_age_ms !== null && a.palm_age_ms !== undefined && a.palm_age_ms > limit;
   }
 
   function extent(ws, i) {
@@ -499,7 +505,10 @@
     for (const arm of ARMS) {
       const a = s.arms[arm];
       const palm = a.palm;
-      setText(`palm-${arm}`, palm ? `(${fmtVec(palm, 0)}) mm` : "not in view");
+      let where = "not in view";
+      if (palm && palmStale(a)) where = `not in view (last seen ${(a.palm_age_ms / 1000).toFixed(1)} s ago)`;
+      else if (palm) where = `(${fmtVec(palm, 0)}) mm`;
+      setText(`palm-${arm}`, where);
       const badge = $(`badge-${arm}`);
       if (badge.dataset.state !== a.state) {
         badge.dataset.state = a.state;
