@@ -435,6 +435,7 @@ async def check_occlusion(
     report["  of which last frame -> FREEZE state read for the page"] = round(daemon_ms, 1)
     report["  of which that state -> drawn (the browser)"] = round(render_ms, 1)
     report["loop_stall_ms_max_during_occlusion"] = round(stall_ms, 1)
+    report["loop_lost_ms_during_occlusion"] = round(sum(max(0.0, v - 2.0) for v in stalls), 1)
     report["browser_timer_late_ms_max_during_occlusion"] = round(browser_ms, 1)
     badges = [await page.get_attribute(f"#badge-{arm}", "data-state") for arm in ARM_NAMES]
     assert badges == ["FREEZE", "FREEZE"], badges
@@ -447,7 +448,7 @@ async def check_occlusion(
     # most a state period and the drawing. What the machine took beyond that is allowed, as
     # measured: the daemon's loop stalls, and the browser's delay of this very frame beyond
     # its frame budget (LAG_BUDGET_MS) when its own timer shows it was starved.
-    allowance = max(0.0, stall_ms - 10.0)
+    allowance = sum(max(0.0, late - 2.0) for late in stalls)  # what the loop lost, in all
     if browser_ms > 20.0:
         allowance += max(0.0, render_ms - LAG_BUDGET_MS)
     assert daemon_ms <= FREEZE_BUDGET_MS - 16.7 + allowance, report
