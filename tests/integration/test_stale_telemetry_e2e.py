@@ -4,12 +4,14 @@ starved is not.
 The real ur_rtde receive interface (in `teleop.arms.ur.URDriver`) against a UR controller
 simulator child process (real time above everything here, as a controller on its own machine).
 Quiet controller: the simulator is stopped with SIGSTOP. Starved receiver: ur_rtde's receive
-thread is put at ``SCHED_IDLE`` while two CPU hogs keep both cores busy, so it waits for a CPU
-while the controller keeps sending. Loopback address: 127.0.0.143.
+threads are pinned to CPU 0 under a SCHED_FIFO busy loop pinned there too (what a real-time
+writer on a busy host does to a normal-priority thread), so they wait for a CPU while the
+controller keeps sending; the test's own thread reads from CPU 1. Loopback address: 127.0.0.143.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import subprocess
@@ -73,33 +75,56 @@ def test_a_quiet_controller_is_a_lost_link_naming_the_controller(
     assert after_s < 2.5, after_s
 
 
+# A real-time busy loop on CPU 0 for 1.2 s. The kernel's real-time throttling may still give
+# normal threads there up to 5 % of each second; the starvation is far past 0.1 s either way.
+_FIFO_HOG = """
+import os, time
+os.sched_setaffinity(0, {0})
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+t = time.monotonic()
+while time.monotonic() - t < 1.2:
+    pass
+"""
+
+
 def test_a_starved_receive_thread_is_not_a_lost_link(
-    driver: tuple[URDriver, SimProcess],
+    driver: tuple[URDriver, SimProcess], caplog: pytest.LogCaptureFixture
 ) -> None:
     arm, _sim = driver
-    idle = getattr(os, "SCHED_IDLE", None)
-    if idle is None or not arm._receiver_tids:
-        pytest.skip("needs Linux SCHED_IDLE and ur_rtde's receive thread ids")
+    if (
+        not arm._receiver_tids
+        or len(os.sched_getaffinity(0)) < 2
+        or 1 not in os.sched_getaffinity(0)
+    ):
+        pytest.skip("needs CPUs 0 and 1 and ur_rtde's receive thread ids")
     assert _poll(arm, 0.3)[1] is None
-    for tid in arm._receiver_tids:
-        os.sched_setscheduler(tid, idle, os.sched_param(0))
-    hogs = [
-        subprocess.Popen(
-            [sys.executable, "-c", "import time\nt=time.time()\nwhile time.time()-t<1.2: pass"]
-        )
-        for _ in range(os.cpu_count() or 2)
-    ]
+    own_cpus = os.sched_getaffinity(0)
     try:
-        readings, error, _ = _poll(arm, 1.0)
-        stale_seen = arm._starved_reported
-    finally:
-        for hog in hogs:
-            hog.wait(10)
         for tid in arm._receiver_tids:
-            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            os.sched_setaffinity(tid, {0})
+        os.sched_setaffinity(0, {1})  # this (the reading) thread only
+        hog = subprocess.Popen([sys.executable, "-c", _FIFO_HOG], stderr=subprocess.PIPE)
+        try:
+            time.sleep(0.05)
+            if hog.poll() is not None:
+                reason = hog.stderr.read().decode() if hog.stderr else ""
+                pytest.skip(f"cannot run a SCHED_FIFO hog here: {reason!r}")
+            with caplog.at_level(logging.WARNING, logger="teleop.arms.ur"):
+                readings, error, _ = _poll(arm, 1.0)
+        finally:
+            hog.wait(10)
+            if hog.stderr is not None:
+                hog.stderr.close()
+    finally:
+        os.sched_setaffinity(0, own_cpus)
+        for tid in arm._receiver_tids:
+            os.sched_setaffinity(tid, own_cpus)
     assert error is None, f"this host's starvation was taken for a lost link: {error}"
     assert readings > 10
     # The scenario really starved it (else this test proves nothing): the timestamp stalled
     # past the staleness limit and the driver said why it did not call it a lost link.
-    assert stale_seen, "the receive thread was never starved past 0.1 s (hogs too weak?)"
+    warned = [
+        r.getMessage() for r in caplog.records if "starves the receive thread" in r.getMessage()
+    ]
+    assert warned, "the receive thread was never starved past 0.1 s"
     assert _poll(arm, 0.3)[1] is None  # and telemetry flows again
