@@ -608,6 +608,9 @@ class FrameValidator:
             _bump(self.dropped, "reacquired")
             track.t_us, track.pos, track.vel = t_us, pos, track.cand_vel
             track.cand_n = 0
+            # The samples before the relocation are not where the hand is any more: a later
+            # glitch back to them must not count as "continuing" them (see _continued).
+            track.history.clear()
             track.out_id = self._next_id
             self._next_id += 1
         if track.out_id == hand.id:

@@ -185,8 +185,11 @@ def test_what_a_missing_sample_costs_with_full_jitter_and_that_it_dies_out() -> 
     its samples are missing the right arm holds its target and the left one moves on, so
     within 0.3 s of a glitch of L frames they differ by at most what the arm travels in
     L + 1 frame periods at the speed limit, plus the filter's response to the jitter of the
-    sample it did not get (<= 2 mm); 0.3 s later the difference is gone (< 0.05 mm): nothing
-    is left behind."""
+    sample it did not get (<= 2 mm). After that the lagging arm catches up only as fast as the
+    speed limit lets it: while the hand moves at the limit a remainder persists, but from
+    0.1 s after the glitch on it never grows (by more than the filter's 0.05 mm jitter
+    response), stays under 1 mm, and 0.5 s after the last glitch it is gone (< 0.001 mm):
+    nothing is left behind."""
     v_max = Settings().mapping.max_linear_speed
     glitches: list[Glitch] = []
     for i in range(12):
@@ -195,22 +198,32 @@ def test_what_a_missing_sample_costs_with_full_jitter_and_that_it_dies_out() -> 
             glitches.append(LabelSwap(at, 2, "right"))
         else:
             glitches.append(Teleport("right", at, 1 + i % 3, (0.0, 300.0, -953.0)))
-    played = _play("sinusoid", 11, glitches, 6.0)
+    played = _play("sinusoid", 11, glitches, 6.5)
     starts = [(round(g.at_s * RATE), g.frames) for g in glitches]
     near: list[tuple[float, float]] = []  # (deviation, bound)
-    worst_after = 0.0
-    for k in range(round(0.7 * RATE), len(played.targets)):
-        dev = _deviation_mm(played.targets, k)
-        recent = [(k - s, n) for s, n in starts if 0 <= k - s < round(0.3 * RATE)]
-        if recent:
-            frames = recent[-1][1]
-            near.append((dev, v_max * (frames + 1) / RATE * 1e3 + 2.0))
-        else:
-            worst_after = max(worst_after, dev)
+    late = 0.0  # the largest remainder 0.3 s or more after a glitch
+    rise = 0.0  # the largest growth from one frame to the next, 0.1 s or more after a glitch
+    for i, (start, frames) in enumerate(starts):
+        end = starts[i + 1][0] if i + 1 < len(starts) else len(played.targets)
+        devs = [_deviation_mm(played.targets, k) for k in range(start, end)]
+        bound = v_max * (frames + 1) / RATE * 1e3 + 2.0
+        near += [(d, bound) for d in devs[: round(0.3 * RATE)]]
+        late = max([late, *devs[round(0.3 * RATE) :]])
+        settled = devs[round(0.1 * RATE) :]
+        rise = max([rise, *(b - a for a, b in zip(settled, settled[1:], strict=False))])
+    tail_from = starts[-1][0] + round(0.5 * RATE)
+    tail = max(_deviation_mm(played.targets, k) for k in range(tail_from, len(played.targets)))
+    before = max(_deviation_mm(played.targets, k) for k in range(round(0.7 * RATE), starts[0][0]))
     worst_near = max(d for d, _ in near)
-    print(f"missing-sample cost: {worst_near:.3f} mm near a glitch, {worst_after:.4f} mm after")
+    print(
+        f"missing-sample cost: {worst_near:.3f} mm near a glitch, {late:.4f} mm 0.3 s on "
+        f"(grows by <= {rise:.4f} mm), {tail:.6f} mm 0.5 s after the last"
+    )
+    assert before < 1e-9, before  # the twins agree before any glitch
     assert all(d <= bound for d, bound in near), [x for x in near if x[0] > x[1]]
-    assert worst_after < 0.05, worst_after
+    assert rise <= 0.05, rise
+    assert late < 1.0, late
+    assert tail < 0.001, tail
 
 
 # ------------------------------------------------------------------ the glitch injector
