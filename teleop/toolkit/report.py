@@ -1440,6 +1440,8 @@ _DEFINITIONS = (
 def _grip_counts(g: GripperReport) -> str:
     sync = f" (+{g.sync_commands} sync)" if g.sync_commands else ""
     ignored = f" ({g.ignored} ignored)" if g.ignored else ""
+    if g.gripper == "none" and not g.commands:
+        return f"no gripper / {g.gesture_transitions}{ignored}"
     return f"{g.commands} / {g.gesture_transitions}{sync}{ignored}"
 
 

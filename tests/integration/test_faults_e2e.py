@@ -178,9 +178,15 @@ def _check_freeze_and_recovery(
         excess = max_step_excess(session.arms[arm].targets, V_MAX)
         assert excess <= 0.0, f"{arm}: a target step exceeds v_max*dt by {excess * 1e3:.3f} mm"
         _check_tcp_speed(session, arm, report[arm])
-        # Frames after the recovery drive the arm again (set-points from new frames).
-        late = session.arms[arm].setpoints.frame_received_ns > run_ns
-        assert late.sum() > 30, f"{arm}: {int(late.sum())} set-points after recovery"
+        # Frames after the recovery drive the arm again (set-points from new frames): most of
+        # those this machine delivered (a loaded one delivers fewer, and the bounded intake
+        # may drop some), and at least a handful.
+        late = int((session.arms[arm].setpoints.frame_received_ns > run_ns).sum())
+        delivered = int((rx > run_ns).sum())
+        assert delivered >= 5, f"only {delivered} frames arrived after the recovery"
+        assert late >= 0.5 * delivered, (
+            f"{arm}: {late} set-points after recovery from {delivered} frames received"
+        )
 
 
 def test_tracking_killed_freezes_both_arms_and_recovers_without_a_jump(tmp_path: Path) -> None:

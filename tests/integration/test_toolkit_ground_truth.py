@@ -345,10 +345,9 @@ def test_sigkill_leaves_a_file_read_up_to_its_last_chunk(tmp_path: Path) -> None
 
 def test_recording_loses_no_message_in_a_20_s_session(tmp_path: Path) -> None:
     """Over a 20 s demo session the recorder drops nothing: every processed frame and every
-    set-point sent is in the file. With no gripper configured, the ok=false records the daemon
-    writes for its grip decisions are not counted as commands, and the grab transitions the
-    analysis finds with the daemon's thresholds are those decisions (after the first, which
-    synchronises)."""
+    set-point sent is in the file. With no gripper configured nothing is commanded and no
+    gripper record is written, and the analysis still finds the demo's grab gestures with the
+    daemon's thresholds (reported as gestures, not as missed commands)."""
     run = run_session(tmp_path, name="long", duration_s=20.0, motion="demo", hosts=HOSTS_C)
     assert run.exit_code == 0
     assert run.recorder_dropped == 0
@@ -362,9 +361,9 @@ def test_recording_loses_no_message_in_a_20_s_session(tmp_path: Path) -> None:
         decisions = run.session.counts.get(f"/{arm}/gripper", 0)
         print(f"{arm} gripper: {grip}; {decisions} grip record(s)")
         assert grip.gripper == "none" and grip.commands == 0 and grip.reliability is None
-        assert grip.ignored == decisions
+        assert decisions == 0 and grip.ignored == 0, f"{arm}: gripper records without a gripper"
         check(
-            decisions >= 3 and abs(grip.gesture_transitions - (decisions - 1)) <= 1,
-            f"{arm}: {grip.gesture_transitions} transitions for {decisions} grip decisions",
+            grip.gesture_transitions >= 2,
+            f"{arm}: {grip.gesture_transitions} grab transitions found in the demo's 20 s",
             run,
         )

@@ -149,8 +149,9 @@ def test_debounce_and_hysteresis_come_from_the_settings(tmp_path: Path) -> None:
 
 
 def test_gripper_none_records_are_not_commands(tmp_path: Path) -> None:
-    """With gripper "none" the daemon still records an ok=false "open" (and its decisions):
-    they are ignored, reported as such, and reliability is not applicable (no "(+1 sync)")."""
+    """Recordings from before the daemon stopped writing gripper records for gripper "none"
+    hold an ok=false "open" and its decisions: they are ignored, reported as such, and
+    reliability is not applicable (no "(+1 sync)")."""
     path = record(
         tmp_path / "none.mcap",
         settings=daemon_toml(),
@@ -163,7 +164,7 @@ def test_gripper_none_records_are_not_commands(tmp_path: Path) -> None:
     assert (g.commands, g.sync_commands, g.spurious) == (0, 0, 0)
     assert g.gesture_transitions == 2 and g.reliability is None and g.matched_fraction is None
     text = format_report(report)
-    assert "(+1 sync)" not in text and "0 / 2 (3 ignored)" in text
+    assert "(+1 sync)" not in text and "no gripper / 2 (3 ignored)" in text
     assert any("ok=false record(s) ignored" in n for n in report.notes)
 
 
