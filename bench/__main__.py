@@ -17,7 +17,7 @@ import time
 import traceback
 from typing import Any
 
-MODULES = ["calibration", "filters", "kinematics", "pipeline"]
+MODULES = ["calibration", "filters", "kinematics", "ur_sim", "pipeline"]
 
 
 def _fmt(value: Any) -> str:

@@ -262,9 +262,26 @@ def jacobian(q: Sequence[float] | FloatArray) -> FloatArray:
 
 
 def forward_and_jacobian(q: Sequence[float] | FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Flange transform (4, 4) and geometric Jacobian (6, 6) at ``q``, sharing one FK pass."""
-    frames = _frames(_as_joints(q))
-    return frames[-1], _jacobian_from_frames(frames)
+    """Flange transform (4, 4) and geometric Jacobian (6, 6) at ``q``, sharing one FK pass.
+
+    In plain floats from `_chain`, with two numpy arrays built at the end: the controller
+    simulator calls this every cycle the arm moves (500 Hz), where a dozen small numpy
+    operations cost several times the arithmetic."""
+    chain = _chain(_as_joints(q), every=True)
+    end = chain[-1]
+    px, py, pz = end[3], end[7], end[11]
+    rows: list[list[float]] = [[], [], [], [], [], []]
+    for t in chain[:6]:
+        zx, zy, zz = t[2], t[6], t[10]
+        rx, ry, rz = px - t[3], py - t[7], pz - t[11]
+        rows[0].append(zy * rz - zz * ry)
+        rows[1].append(zz * rx - zx * rz)
+        rows[2].append(zx * ry - zy * rx)
+        rows[3].append(zx)
+        rows[4].append(zy)
+        rows[5].append(zz)
+    flange = np.array([end[0:4], end[4:8], end[8:12], (0.0, 0.0, 0.0, 1.0)])
+    return flange, np.array(rows)
 
 
 def pose_error(target: FloatArray, current: FloatArray) -> FloatArray:
@@ -280,8 +297,8 @@ def pose_error(target: FloatArray, current: FloatArray) -> FloatArray:
 
 def within_joint_limits(q: Sequence[float] | FloatArray) -> bool:
     """True when every joint angle is inside ``JOINT_LOWER``..``JOINT_UPPER``."""
-    arr = _as_joints(q)
-    return bool(np.all(arr >= _LOWER) and np.all(arr <= _UPPER))
+    values = _as_joints(q).tolist()  # plain floats: a few µs instead of ~25 with numpy
+    return all(lo <= v <= hi for v, lo, hi in zip(values, JOINT_LOWER, JOINT_UPPER, strict=True))
 
 
 def _wrap_into_limits(q: FloatArray, seed: FloatArray) -> FloatArray | None:

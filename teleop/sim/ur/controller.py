@@ -187,6 +187,7 @@ class Controller:
         self.int_in: dict[int, int] = {}
         self.double_in: dict[int, float] = {}
         self.int_out: dict[int, int] = {}
+        self.bit_registers: dict[int, bool] = {}  # not modelled: every bit register reads False
         self.double_out: dict[int, float] = {}
         self._events = events or (lambda _name, _fields: None)
         self._now = 0.0
@@ -204,6 +205,15 @@ class Controller:
         self._last_ik_warning = -1.0
         self._flange = kin.forward_matrix(q)
         self._tcp_speed = np.zeros(6)
+        # Forward kinematics is the cycle's largest cost; a held arm (the usual case) keeps
+        # its joints bit for bit, so the last solution is reused until they change.
+        self._fk_q = np.array(q, dtype=float)
+        self._fk_jac = kin.jacobian(self._fk_q)
+        self._tcp_cache: tuple[float, ...] | None = None
+        self._servo_ik_key: tuple[list[float], list[float]] | None = None
+        self._at_rest = False  # idle, and the last cycle changed nothing
+        self._servo_ik_solution: kin.Joints | None = None
+        self._flange_pose_cache: tuple[float, ...] | None = None
 
     # ------------------------------------------------------------------ registers
     def _in_int(self, index: int) -> int:
@@ -413,7 +423,12 @@ class Controller:
             if cmd == 24:
                 pose = self._in_vector(0)
                 seed = st.target_q if st.mode == "servo" else st.q
-                solution = servo_inverse(pose.tolist(), seed.tolist())
+                key = (pose.tolist(), seed.tolist())
+                if key == self._servo_ik_key:  # the same set-point again: the same joints
+                    solution = self._servo_ik_solution
+                else:
+                    solution = servo_inverse(key[0], key[1])
+                    self._servo_ik_key, self._servo_ik_solution = key, solution
                 if solution is None:
                     self._warn_ik(pose)
                     self.stop_program("servoL: inverse kinematics failed")
@@ -587,6 +602,8 @@ class Controller:
     # ------------------------------------------------------------------ motion
     def _integrate(self) -> None:
         st = self.state
+        if st.mode == "idle" and self._at_rest:
+            return  # nothing moves and nothing changed since the last cycle
         dt = self.dt
         q_old = st.q.copy()
         qd_old = st.qd.copy()
@@ -594,7 +611,10 @@ class Controller:
         if st.mode == "servo":
             alpha = 1.0 - math.exp(-dt / self._servo_tau)
             step = (st.target_q - st.q) * alpha
-            st.q = st.q + np.clip(step, -limits * dt, limits * dt)
+            if float(np.max(np.abs(step))) < 1e-12:
+                st.q = st.target_q.copy()  # arrived (the approach is otherwise endless)
+            else:
+                st.q = st.q + np.clip(step, -limits * dt, limits * dt)
         elif st.mode == "speed":
             if self._speed_tool is not None:
                 jac = kin.jacobian(st.q)
@@ -642,27 +662,40 @@ class Controller:
         st.qdd = (st.qd - qd_old) / dt
         if st.mode != "servo":
             st.target_q = st.q.copy()
-        self._flange, jac = kin.forward_and_jacobian(st.q)
-        self._tcp_speed = jac @ st.qd
+        if np.array_equal(st.q, self._fk_q):
+            self._at_rest = not st.qd.any() and not st.qdd.any()
+        else:
+            self._flange, self._fk_jac = kin.forward_and_jacobian(st.q)
+            self._fk_q = st.q.copy()
+            self._tcp_cache = self._flange_pose_cache = None
+            self._at_rest = False
+        self._tcp_speed = self._fk_jac @ st.qd
 
     # ------------------------------------------------------------------ outputs
     def tcp_pose(self) -> tuple[float, ...]:
         """The reported actual TCP pose (flange plus the configured offset)."""
-        pose = list(kin.matrix_to_pose(self._flange))
-        for i in range(3):
-            pose[i] += float(self.tcp_offset[i])
-        return tuple(pose)
+        if self._tcp_cache is None:
+            pose = list(self._flange_pose())
+            for i in range(3):
+                pose[i] += float(self.tcp_offset[i])
+            self._tcp_cache = tuple(pose)
+        return self._tcp_cache
+
+    def _flange_pose(self) -> tuple[float, ...]:
+        if self._flange_pose_cache is None:
+            self._flange_pose_cache = tuple(kin.matrix_to_pose(self._flange))
+        return self._flange_pose_cache
 
     def outputs(self, now: float, execution_ms: float) -> dict[str, Value]:
         """Every named RTDE output this simulator reports (registers looked up separately)."""
         st = self.state
-        q = tuple(float(v) for v in st.q)
-        qd = tuple(float(v) for v in st.qd)
-        qdd = tuple(float(v) for v in st.qdd)
-        target_q = tuple(float(v) for v in (st.target_q if st.mode == "servo" else st.q))
-        flange = kin.matrix_to_pose(self._flange)
+        q = tuple(st.q.tolist())
+        qd = tuple(st.qd.tolist())
+        qdd = tuple(st.qdd.tolist())
+        target_q = tuple((st.target_q if st.mode == "servo" else st.q).tolist())
+        flange = self._flange_pose()
         tcp = self.tcp_pose()
-        tcp_speed = tuple(float(v) for v in self._tcp_speed)
+        tcp_speed = tuple(self._tcp_speed.tolist())
         zeros6 = (0.0,) * 6
         running = st.runtime_state == RUNTIME_PLAYING
         protective = st.safety_mode == SAFETY_PROTECTIVE_STOP
@@ -742,17 +775,3 @@ class Controller:
             "tcp_force_scalar_window": zeros6,
         }
         return values
-
-    def register_value(self, name: str) -> Value:
-        """Value of a register output (``output_int_register_N`` and friends)."""
-        if name.startswith("output_int_register_"):
-            return self.int_out.get(int(name[20:]), 0)
-        if name.startswith("output_double_register_"):
-            return self.double_out.get(int(name[23:]), 0.0)
-        if name.startswith("input_int_register_"):
-            return self.int_in.get(int(name[19:]), 0)
-        if name.startswith("input_double_register_"):
-            return self.double_in.get(int(name[22:]), 0.0)
-        if name.startswith(("output_bit_register_", "input_bit_register_")):
-            return False
-        raise KeyError(name)

@@ -36,9 +36,7 @@ class Program:
     @property
     def is_protective_stop(self) -> bool:
         """True for a program that only calls ``protective_stop()`` (comments aside)."""
-        body = [
-            line.split("#", 1)[0].strip() for line in self.text.splitlines()[1:-1]
-        ]
+        body = [line.split("#", 1)[0].strip() for line in self.text.splitlines()[1:-1]]
         statements = [line for line in body if line]
         return bool(statements) and all(line == "protective_stop()" for line in statements)
 

@@ -45,6 +45,25 @@ _POSE_COMMANDS = frozenset({2, 3, 24})  # d0..d5 carry a pose
 _JOINT_COMMANDS = frozenset({1, 4, 11, 9})  # d0..d5 carry joints (or joint speeds)
 
 
+_REGISTER_PREFIXES = (
+    ("output_int_register_", "int_out", 0),
+    ("output_double_register_", "double_out", 0.0),
+    ("input_int_register_", "int_in", 0),
+    ("input_double_register_", "double_in", 0.0),
+)
+
+
+def _register_source(name: str) -> tuple[str, int, float | int] | None:
+    """Where a register output is read: (Controller dict attribute, index, default); bit
+    registers read as an always-empty dict (False). None for a named output."""
+    for prefix, attr, default in _REGISTER_PREFIXES:
+        if name.startswith(prefix):
+            return (attr, int(name[len(prefix) :]), default)
+    if name.startswith(("output_bit_register_", "input_bit_register_")):
+        return ("bit_registers", 0, False)
+    return None
+
+
 @dataclass(eq=False)
 class _RtdeConnection:
     conn_id: int
@@ -52,7 +71,9 @@ class _RtdeConnection:
     peer: str
     send_lock: threading.Lock = field(default_factory=threading.Lock)
     output: rtde.Recipe | None = None
-    output_registers: tuple[bool, ...] = ()
+    # Per output name: None (a named output) or the register (controller dict attribute,
+    # index, default) it reads; and whether it is a vector (flattened into the packer).
+    output_plan: tuple[tuple[str, tuple[str, int, float | int] | None, bool], ...] = ()
     frequency: float = 0.0
     started: bool = False
     next_due_ns: int = 0
@@ -271,7 +292,7 @@ class ControllerSimulator:
             ctl.step(controller_time, now_ns)
             self.cycles += 1
             self._last_tcp = ctl.tcp_pose()
-            self._last_q = tuple(float(v) for v in ctl.state.q)
+            self._last_q = tuple(ctl.state.q.tolist())
             outputs: dict[str, rtde.Value] | None = None
             for conn in list(self._rtde_conns.values()):
                 if not conn.started or conn.output is None or now_ns < conn.next_due_ns:
@@ -283,11 +304,16 @@ class ControllerSimulator:
                 if outputs is None:
                     execution_ms = (time.perf_counter() - began) * 1000.0
                     outputs = ctl.outputs(controller_time, execution_ms)
-                values = {
-                    name: (ctl.register_value(name) if is_reg else outputs[name])
-                    for name, is_reg in zip(conn.output.names, conn.output_registers, strict=True)
-                }
-                body = struct.pack(">B", conn.output.recipe_id) + conn.output.pack(values)
+                flat: list[float | int | bool] = []
+                for name, register, is_vector in conn.output_plan:
+                    if register is not None:
+                        attr, index, default = register
+                        flat.append(getattr(ctl, attr).get(index, default))
+                    elif is_vector:
+                        flat.extend(outputs[name])  # type: ignore[arg-type]
+                    else:
+                        flat.append(outputs[name])  # type: ignore[arg-type]
+                body = struct.pack(">B", conn.output.recipe_id) + conn.output.packer.pack(*flat)
                 sends.append((conn, rtde.message(rtde.RTDE_DATA_PACKAGE, body)))
         return sends
 
@@ -425,11 +451,9 @@ class ControllerSimulator:
             with self.lock:
                 recipe_id = 1 if conn.output is None else conn.output.recipe_id + 1
                 conn.output = rtde.Recipe.build(recipe_id, names, types)
-                conn.output_registers = tuple(
-                    n.startswith(("output_int_register_", "output_double_register_"))
-                    or n.startswith(("input_int_register_", "input_double_register_"))
-                    or n.startswith(("output_bit_register_", "input_bit_register_"))
-                    for n in names
+                conn.output_plan = tuple(
+                    (n, _register_source(n), t in rtde.VECTOR_LENGTHS)
+                    for n, t in zip(names, types, strict=True)
                 )
                 conn.frequency = frequency
         if missing:
