@@ -380,6 +380,9 @@ class Service:
         if self._stop.is_set():
             return
         error = None if future.cancelled() else future.exception()
+        if error is None and self.writers[arm].stop_requested:
+            log.info("arm writer stopped on request", arm=arm)  # stop() called in-process
+            return
         cause = f"{arm} arm writer ended: {error!r}" if error else f"{arm} arm writer ended"
         log.error("arm writer failed", arm=arm, error=cause)
         self._writer_fault = cause

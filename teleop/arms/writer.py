@@ -209,6 +209,11 @@ class ArmWriter:
     def action(self) -> ArmAction:
         return self._action
 
+    @property
+    def stop_requested(self) -> bool:
+        """True once :meth:`stop` was called (the loop then ends by design, not by a fault)."""
+        return self._stopping.is_set()
+
     def start(self) -> asyncio.Future[None]:
         """Run the servo loop in the arm's executor; the future ends when the loop does."""
         self._future = self._loop.run_in_executor(self._executor, self._run)
