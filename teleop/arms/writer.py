@@ -305,7 +305,9 @@ class ArmWriter:
                 with self._lock:
                     self._target = None  # never resume toward a pre-disconnect target
                 self._report_link(
-                    True, "connected (watching only: protective stop latched)" if watch_only
+                    True,
+                    "connected (watching only: protective stop latched)"
+                    if watch_only
                     else "connected",
                 )
                 try:
@@ -328,7 +330,17 @@ class ArmWriter:
             self.connected = False
 
     def _final_stop(self) -> None:
-        """On shutdown: decelerate an arm that was still being streamed to."""
+        """On shutdown: deliver a protective stop asked for but not yet sent (a fault stops
+        the daemon right after asking for it: the stop must not be lost in the race), else
+        decelerate an arm that was still being streamed to."""
+        with self._lock:
+            action = self._action
+        if action == "protective_stop" and self._stop_sent != action and not self._safety_stopped:
+            try:
+                self._command(action, None, -1)
+            except ArmError as exc:
+                self._log.warning("protective stop on shutdown failed", error=str(exc))
+            return
         if not self._servoing or self._safety_stopped:
             return  # not moving under servo control: nothing to decelerate
         try:
