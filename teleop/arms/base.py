@@ -103,7 +103,8 @@ class ArmDriver(Protocol):
         """Leave servo mode and decelerate to rest (ur_rtde ``servoStop``)."""
 
     def trigger_protective_stop(self) -> None:
-        """Ask the controller for a protective stop (ur_rtde ``triggerProtectiveStop``)."""
+        """Ask the controller for a protective stop and return once it reports one; must not
+        block without a deadline (the ur_rtde driver sends the protective_stop() program)."""
 
     def fallback_protective_stop(self) -> str:
         """Stop the arm on a path independent of the servo link, from any thread: the writer

@@ -482,44 +482,51 @@ class URDriver:
 
     @_waits_for_reply
     def trigger_protective_stop(self) -> None:
-        """Ask the controller for a protective stop."""
-        control, receive = self._require()
-        self._call("triggerProtectiveStop", control.triggerProtectiveStop)
-        # ur_rtde returns False when the stop arrives before the "done" signal; what counts
-        # is that the controller now reports the stop.
+        """Ask the controller for a protective stop, on a path that cannot block: the one-line
+        ``protective_stop()`` program on the script port (a fresh socket with a timeout; the
+        dashboard's ``stop`` if that port is unreachable), then up to 0.5 s for the receive
+        interface to report the stop. Not ur_rtde's ``triggerProtectiveStop``: it waits for its
+        control script's answer without a deadline, so a controller that died mid-call held
+        the arm's writer thread for good (no link loss noticed, no shutdown)."""
+        receive = self._require_receive()
+        how = self._send_stop_program(timeout_s=0.25)
         deadline = time.monotonic() + 0.5
         while time.monotonic() < deadline:
             try:
                 if int(receive.getSafetyMode()) in STOPPING_SAFETY_MODES:
                     return
             except RuntimeError as exc:
-                raise ArmConnectionError(self.name, f"triggerProtectiveStop: {exc}") from exc
+                raise ArmConnectionError(self.name, f"protective stop: {exc}") from exc
             time.sleep(0.002)
-        raise ArmCommandError(self.name, "triggerProtectiveStop: no safety stop reported in 0.5 s")
+        raise ArmCommandError(self.name, f"protective stop ({how}): not reported in 0.5 s")
 
-    def fallback_protective_stop(self, timeout_s: float = 0.25) -> str:
-        """Stop the arm without ur_rtde (callable from any thread; see ArmDriver).
-
-        Sends a one-line URScript program calling ``protective_stop()`` to the script port
-        (30003): the controller replaces whatever program runs with it, and it latches a
-        protective stop as ``triggerProtectiveStop`` does. Only when that port cannot be
-        reached, the dashboard's ``stop`` (29999) stops the running program instead. Then the
-        dashboard's ``safetystatus`` is asked until it confirms (within ``timeout_s``). Fresh
-        sockets with timeouts: nothing here waits on ur_rtde's state or locks.
-        """
+    def _send_stop_program(self, timeout_s: float) -> str:
+        """Send ``protective_stop()`` to the script port, else the dashboard's ``stop``; what
+        went out. Raises ArmConnectionError when neither port answers."""
         failures: list[str] = []
-        how = ""
         try:
             with socket.create_connection((self.host, SCRIPT_PORT), timeout=timeout_s) as sock:
                 sock.sendall(PROTECTIVE_STOP_PROGRAM.encode("ascii"))
-            how = f"protective_stop() on {self.host}:{SCRIPT_PORT}"
+            return f"protective_stop() on {self.host}:{SCRIPT_PORT}"
         except OSError as exc:
             failures.append(f"script port {SCRIPT_PORT}: {exc}")
         try:
             with _Dashboard(self.host, timeout_s) as dashboard:
-                if not how:
-                    reply = dashboard.ask("stop")
-                    how = f"dashboard stop on {self.host} ({reply!r})"
+                reply = dashboard.ask("stop")
+            return f"dashboard stop on {self.host} ({reply!r})"
+        except OSError as exc:
+            failures.append(f"dashboard: {exc}")
+        raise ArmConnectionError(self.name, f"protective stop failed: {'; '.join(failures)}")
+
+    def fallback_protective_stop(self, timeout_s: float = 0.25) -> str:
+        """Stop the arm again, from any thread (see ArmDriver): the same program as
+        :meth:`trigger_protective_stop` (the controller replaces whatever runs with it and
+        latches a protective stop), then the dashboard's ``safetystatus`` asked until it
+        confirms (within ``timeout_s``). Fresh sockets with timeouts: nothing here waits on
+        ur_rtde's state or locks, so it works while the writer's own call is stuck."""
+        how = self._send_stop_program(timeout_s)
+        try:
+            with _Dashboard(self.host, timeout_s) as dashboard:
                 deadline = time.monotonic() + timeout_s
                 status = dashboard.ask("safetystatus")
                 while "PROTECTIVE_STOP" not in status and time.monotonic() < deadline:
@@ -527,12 +534,7 @@ class URDriver:
                     status = dashboard.ask("safetystatus")
                 return f"{how}; dashboard: {status}"
         except OSError as exc:
-            failures.append(f"dashboard: {exc}")
-        if how:
-            return f"{how}; not confirmed ({'; '.join(failures)})"
-        raise ArmConnectionError(
-            self.name, f"fallback protective stop failed: {'; '.join(failures)}"
-        )
+            return f"{how}; not confirmed (dashboard: {exc})"
 
     def kick_watchdog(self) -> None:
         """Feed the controller's RTDE watchdog (skipped when a servoL already fed it)."""

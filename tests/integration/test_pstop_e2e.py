@@ -1,17 +1,23 @@
 """A protective stop that cannot block, and never restarts a program until reset, judged at the
 two controller simulators.
 
-The left simulator drops every RTDE package carrying command 31 (dashboard ``sim drop
-command 31``), so ur_rtde's ``triggerProtectiveStop`` on that arm blocks in the writer thread,
-as it once did under load. A protective stop raised inside the right controller then latches
-PROTECTIVE_STOP on both arms. What must hold, from the simulators' records:
+ur_rtde's ``triggerProtectiveStop`` waits for its control script's answer without a deadline:
+once it blocked in the writer thread under load, and a controller that died mid-call held the
+thread for good. The driver therefore never calls it; it sends the one-line ``protective_stop()``
+program on the script port (fresh socket, timeout). To prove the blocking call is not on the
+path, the left simulator drops every RTDE package carrying command 31 (dashboard ``sim drop
+command 31``: a ``triggerProtectiveStop`` would block). A protective stop raised inside the right
+controller then latches PROTECTIVE_STOP on both arms. What must hold, from the simulators'
+records:
 
-* the left controller is protectively stopped anyway, by the writer's fallback path (a
-  ``protective_stop()`` program on the script port), within the 50 ms confirmation deadline
-  plus the fallback's own round trip (bounded here by what the machine did, see below);
-* no program is started on either controller after the stop (no re-upload, no restart: the
-  blocked arm's link may be declared lost and reconnected, but only to watch) until the
-  operator's ``reset``; after the reset both programs run again and both arms are in HALT.
+* the left controller is protectively stopped by the ``protective_stop()`` program, within the
+  50 ms confirmation deadline plus a round trip (bounded here by what the machine did, see
+  below), and no command 31 ever reached it;
+* no program is started on either controller after the stop (no re-upload, no restart)
+  until the operator's ``reset``; after the reset both programs run again and both arms are
+  in HALT.
+* (second test) a controller killed while the stop is latched is a lost link at once, and
+  reconnecting to its restarted simulator only watches and restores the stop.
 
 Loopback addresses: 127.0.0.133/134.
 """
@@ -79,8 +85,7 @@ def test_blocked_trigger_still_stops_the_arm_and_nothing_restarts_until_reset(
                 await wait_until(
                     lambda: both_in(service, SafetyState.PROTECTIVE_STOP), 2.0, "both PSTOP"
                 )
-                # Long enough for the blocked call to end, the link to be declared lost and
-                # re-opened (watching only), and for any restart that should not happen.
+                # Long enough for any restart that should not happen.
                 await asyncio.sleep(2.0)
                 assert both_in(service, SafetyState.PROTECTIVE_STOP), states(service)
                 marks["before_reset"] = time.monotonic_ns()
@@ -109,7 +114,7 @@ def test_blocked_trigger_still_stops_the_arm_and_nothing_restarts_until_reset(
     right_raised = _events_after(sims["right"], "protective_stop", marks["inject"])
     right_raised_ns = int(right_raised[0]["t_ns"])
     dropped = _events_after(sims["left"], "command_dropped", marks["inject"])
-    assert dropped, "the left simulator never saw (and dropped) triggerProtectiveStop"
+    assert not dropped, f"the blocking triggerProtectiveStop was sent: {dropped}"
     left_stops = _events_after(sims["left"], "protective_stop", marks["inject"])
     assert left_stops, "the left controller was never protectively stopped"
     left_stop = left_stops[0]
@@ -141,7 +146,7 @@ def test_blocked_trigger_still_stops_the_arm_and_nothing_restarts_until_reset(
         ]
         assert not late, f"{arm}: {len(late)} servoL while the stop was latched"
     report["left_reconnects"] = len(_events_after(sims["left"], "rtde_connected", latched_ns))
-    print("protective stop with a blocked trigger:", report)
+    print("protective stop (triggerProtectiveStop would block):", report)
 
 
 def test_reconnect_while_latched_only_watches_and_restores_the_stop(tmp_path: Path) -> None:
