@@ -96,7 +96,7 @@ import tempfile
 import time
 from collections.abc import Callable, Sequence
 from contextlib import ExitStack
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -617,8 +617,18 @@ async def _drive(service: Service, sc: Scenario, sim_pids: list[int], res: RunRe
     packetiser: asyncio.Task[None] | None = None
     try:
         if sc.staircase:
+            # The pipeline as it was before the per-set-point limits: the writers send each
+            # target as it is, and the mapping's per-frame limiter holds the configured
+            # acceleration itself (it now pre-shapes with TARGET_ACCEL_FACTOR times it).
             for writer in service.writers.values():
                 writer._limiter = _Staircase()  # type: ignore[assignment]  # bench-only
+            configured = service.settings.mapping
+            for mapping in service.engine.mappings.values():
+                mapping._limits = replace(  # bench-only: the limits it had before
+                    mapping._limits,
+                    max_linear_accel=configured.max_linear_accel,
+                    max_angular_accel=configured.max_angular_accel,
+                )
         if sc.paper:
             packetiser = asyncio.create_task(
                 Packetiser(dict(service.writers), paper_packet_hz(sc)).run(), name="packetiser"
