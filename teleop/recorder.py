@@ -63,17 +63,24 @@ __all__ = [
     "GENERIC_SCHEMA_NAME",
     "METADATA_NAME",
     "RECORDER_TOPIC",
+    "SCENE_TOPIC",
+    "TF_TOPIC",
+    "WORLD_FRAME",
     "TOPICS",
     "FrameClock",
     "Recorder",
     "RecorderStats",
     "SessionClock",
     "TopicSpec",
+    "frame_transform",
     "hands_message",
     "pose_in_frame",
     "rotvec_to_quaternion",
+    "scene_messages",
     "setpoint_message",
+    "target_markers",
     "telemetry_message",
+    "workspace_scene",
 ]
 
 # --------------------------------------------------------------------------------------------
@@ -280,10 +287,14 @@ SAFETY_SCHEMA: Final = _schema(
 SETTINGS_SCHEMA: Final = _schema(
     "teleop.Settings", "The settings file in force.", _obj({"toml": _STR})
 )
+_CALIBRATION_ARM: Final[dict[str, Any]] = {
+    "type": ["object", "null"],
+    "description": "the arm's calibration, or null when it has none",
+}
 CALIBRATION_SCHEMA: Final = _schema(
     "teleop.Calibration",
-    "Each arm's calibration in force.",
-    _obj({"left": {"type": "object"}, "right": {"type": "object"}}, required=()),
+    "Each arm's calibration in force (null for an arm without one).",
+    _obj({"left": _CALIBRATION_ARM, "right": _CALIBRATION_ARM}, required=()),
 )
 STATS_SCHEMA: Final = _schema("teleop.Stats", "Periodic counters (free form).", {"type": "object"})
 RECORDER_STATS_SCHEMA: Final = _schema(
@@ -298,6 +309,63 @@ RECORDER_STATS_SCHEMA: Final = _schema(
             "sanitized": _INT,
             "queued": _INT,
             "queue_high_water": _INT,
+            "reordered": {
+                **_INT,
+                "description": "messages whose log time was raised to their channel's last one",
+            },
+        }
+    ),
+)
+
+_TIME: Final = _obj({"sec": _INT, "nsec": _INT})
+_XYZ: Final = _obj({"x": _NUM, "y": _NUM, "z": _NUM})
+_QUAT: Final = _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM})
+_POSE: Final = _obj({"position": _XYZ, "orientation": _QUAT})
+_COLOR: Final = _obj({"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM})
+_ARRAY: Final[dict[str, Any]] = {"type": "array"}
+
+FRAME_TRANSFORM_SCHEMA: Final = _schema(
+    "foxglove.FrameTransform",
+    "The pose of a child frame in its parent frame (Foxglove well-known schema).",
+    _obj(
+        {
+            "timestamp": _TIME,
+            "parent_frame_id": _STR,
+            "child_frame_id": _STR,
+            "translation": _XYZ,
+            "rotation": _QUAT,
+        }
+    ),
+)
+
+_SHAPE: Final = _obj({"pose": _POSE, "size": _XYZ, "color": _COLOR})
+SCENE_UPDATE_SCHEMA: Final = _schema(
+    "foxglove.SceneUpdate",
+    "Scene entities to show in a 3D panel (Foxglove well-known schema; cubes and spheres used).",
+    _obj(
+        {
+            "deletions": _ARRAY,
+            "entities": {
+                "type": "array",
+                "items": _obj(
+                    {
+                        "timestamp": _TIME,
+                        "frame_id": _STR,
+                        "id": _STR,
+                        "lifetime": _TIME,
+                        "frame_locked": _BOOL,
+                        "metadata": _ARRAY,
+                        "arrows": _ARRAY,
+                        "cubes": {"type": "array", "items": _SHAPE},
+                        "spheres": {"type": "array", "items": _SHAPE},
+                        "cylinders": _ARRAY,
+                        "lines": _ARRAY,
+                        "triangles": _ARRAY,
+                        "texts": _ARRAY,
+                        "models": _ARRAY,
+                    }
+                ),
+            },
         }
     ),
 )
@@ -314,6 +382,9 @@ class TopicSpec:
 
 
 RECORDER_TOPIC: Final = "/recorder"
+TF_TOPIC: Final = "/tf"
+SCENE_TOPIC: Final = "/scene"
+WORLD_FRAME: Final = "world"
 METADATA_NAME: Final = "teleop"
 
 TOPICS: Final[Mapping[str, TopicSpec]] = {
@@ -326,12 +397,16 @@ TOPICS: Final[Mapping[str, TopicSpec]] = {
             ("setpoint", "teleop.Setpoint", SETPOINT_SCHEMA),
             ("telemetry", "teleop.Telemetry", TELEMETRY_SCHEMA),
             ("tcp", "foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA),
+            ("target_pose", "foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA),
+            ("palm", "foxglove.PoseInFrame", POSE_IN_FRAME_SCHEMA),
             ("gripper", "teleop.GripperCommand", GRIPPER_SCHEMA),
         )
     },
     "/safety": TopicSpec("teleop.SafetyEvent", SAFETY_SCHEMA),
     "/settings": TopicSpec("teleop.Settings", SETTINGS_SCHEMA),
     "/calibration": TopicSpec("teleop.Calibration", CALIBRATION_SCHEMA),
+    TF_TOPIC: TopicSpec("foxglove.FrameTransform", FRAME_TRANSFORM_SCHEMA),
+    SCENE_TOPIC: TopicSpec("foxglove.SceneUpdate", SCENE_UPDATE_SCHEMA),
     "/stats": TopicSpec("teleop.Stats", STATS_SCHEMA),
     RECORDER_TOPIC: TopicSpec("teleop.RecorderStats", RECORDER_STATS_SCHEMA),
 }
@@ -369,6 +444,132 @@ def pose_in_frame(pose6: Iterable[float], frame_id: str, t_ns: int) -> dict[str,
             "orientation": {"x": qx, "y": qy, "z": qz, "w": qw},
         },
     }
+
+
+def frame_transform(parent: str, child: str, pose6: Iterable[float], t_ns: int) -> dict[str, Any]:
+    """A ``foxglove.FrameTransform``: frame ``child`` at ``pose6`` (``[x, y, z, rx, ry, rz]``,
+    metres and a rotation vector in radians) in frame ``parent``; ``t_ns`` Unix-epoch ns."""
+    x, y, z, rx, ry, rz = (float(v) for v in pose6)
+    qx, qy, qz, qw = rotvec_to_quaternion(rx, ry, rz)
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    return {
+        "timestamp": {"sec": sec, "nsec": nsec},
+        "parent_frame_id": parent,
+        "child_frame_id": child,
+        "translation": {"x": x, "y": y, "z": z},
+        "rotation": {"x": qx, "y": qy, "z": qz, "w": qw},
+    }
+
+
+_ARM_COLORS: Final[dict[str, tuple[float, float, float]]] = {
+    "left": (0.20, 0.55, 0.95),
+    "right": (0.95, 0.55, 0.15),
+}
+
+
+def _entity(arm: str, kind: str, t_ns: int) -> dict[str, Any]:
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    entity: dict[str, Any] = {
+        "timestamp": {"sec": sec, "nsec": nsec},
+        "frame_id": f"base_{arm}",
+        "id": f"{arm}/{kind}",
+        "lifetime": {"sec": 0, "nsec": 0},  # until replaced
+        "frame_locked": True,
+        "metadata": [{"key": "arm", "value": arm}],
+    }
+    for shapes in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts"):
+        entity[shapes] = []
+    entity["models"] = []
+    return entity
+
+
+_IDENTITY: Final = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def workspace_scene(
+    workspaces: Mapping[str, Any], t_ns: int, *, alpha: float = 0.12
+) -> dict[str, Any]:
+    """A ``foxglove.SceneUpdate`` with each arm's workspace: its box (a cube) and its reach
+    sphere, in frame ``base_<arm>``. ``workspaces`` maps an arm to an object with ``box_min``,
+    ``box_max``, ``reach_center``, ``reach_radius`` (metres; a
+    :class:`teleop.settings.WorkspaceSettings`)."""
+    entities = []
+    for arm, ws in workspaces.items():
+        r, g, b = _ARM_COLORS.get(arm, (0.6, 0.6, 0.6))
+        lo, hi = [float(v) for v in ws.box_min], [float(v) for v in ws.box_max]
+        box = _entity(arm, "workspace", t_ns)
+        box["cubes"].append(
+            {
+                "pose": {
+                    "position": dict(
+                        zip("xyz", ((a + c) / 2 for a, c in zip(lo, hi, strict=True)), strict=True)
+                    ),
+                    "orientation": dict(_IDENTITY),
+                },
+                "size": dict(zip("xyz", (c - a for a, c in zip(lo, hi, strict=True)), strict=True)),
+                "color": {"r": r, "g": g, "b": b, "a": alpha},
+            }
+        )
+        diameter = 2.0 * float(ws.reach_radius)
+        box["spheres"].append(
+            {
+                "pose": {
+                    "position": dict(zip("xyz", (float(v) for v in ws.reach_center), strict=True)),
+                    "orientation": dict(_IDENTITY),
+                },
+                "size": {"x": diameter, "y": diameter, "z": diameter},
+                "color": {"r": r, "g": g, "b": b, "a": alpha / 2},
+            }
+        )
+        entities.append(box)
+    return {"deletions": [], "entities": entities}
+
+
+def scene_messages(settings_toml: str, t_ns: int) -> list[tuple[str, dict[str, Any]]]:
+    """What the recorder derives from a ``/settings`` payload: one ``/tf``
+    ``foxglove.FrameTransform`` per arm (``world`` -> ``base_<arm>``, from
+    ``arms.<arm>.base_pose``) and one ``/scene`` ``foxglove.SceneUpdate`` with the workspaces.
+
+    ``t_ns`` is Unix-epoch ns. Raises ConfigError for settings that do not validate.
+    """
+    import tomllib
+
+    from teleop.settings import settings_from_dict
+
+    try:
+        data = tomllib.loads(settings_toml)
+    except tomllib.TOMLDecodeError as exc:
+        from teleop.errors import ConfigError
+
+        raise ConfigError(f"recorded settings: not valid TOML: {exc}") from None
+    settings = settings_from_dict(data, source="recorded settings")
+    out: list[tuple[str, dict[str, Any]]] = []
+    workspaces = {}
+    for arm in ("left", "right"):
+        pose = getattr(settings.arms, arm).base_pose
+        out.append((TF_TOPIC, frame_transform(WORLD_FRAME, f"base_{arm}", pose, t_ns)))
+        workspaces[arm] = getattr(settings.mapping, f"workspace_{arm}")
+    out.append((SCENE_TOPIC, workspace_scene(workspaces, t_ns)))
+    return out
+
+
+def target_markers(arm: str, target: Mapping[str, Any], t_ns: int) -> list[tuple[str, Any]]:
+    """What the recorder derives from a ``/<arm>/target`` payload: ``/<arm>/target_pose`` (the
+    target pose) and ``/<arm>/palm`` (the mapped palm, ``hand_position``, no orientation), both
+    ``foxglove.PoseInFrame`` in ``base_<arm>``. Raises (TypeError, ValueError, KeyError) for a
+    payload without those fields."""
+    frame = f"base_{arm}"
+    px, py, pz = (float(v) for v in target["hand_position"])
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    palm = {
+        "timestamp": {"sec": sec, "nsec": nsec},
+        "frame_id": frame,
+        "pose": {"position": {"x": px, "y": py, "z": pz}, "orientation": dict(_IDENTITY)},
+    }
+    return [
+        (f"/{arm}/target_pose", pose_in_frame(target["pose"], frame, t_ns)),
+        (f"/{arm}/palm", palm),
+    ]
 
 
 def hands_message(frame: Frame) -> dict[str, Any]:
@@ -516,7 +717,9 @@ class RecorderStats:
 
     ``written``: messages in the file; ``dropped``: messages never written (queue full,
     recorded after close, or abandoned when close timed out); ``failed``: payloads that could
-    not be serialised; ``bytes``: file size; ``error``: why writing stopped early, if it did.
+    not be serialised; ``bytes``: file size; ``error``: why writing stopped early, if it did;
+    ``reordered``: messages written with their channel's previous log time because their own
+    was earlier (log times never go back within a channel).
     """
 
     written: int
@@ -527,6 +730,7 @@ class RecorderStats:
     sanitized: int = 0
     queue_high_water: int = 0
     error: str | None = None
+    reordered: int = 0
 
 
 class _UnbufferedFile:
@@ -564,6 +768,9 @@ class _UnbufferedFile:
 
 
 _Item = tuple[str, Any, int]
+
+# Dict payloads the writer thread derives Foxglove messages from.
+_DERIVED_FROM_DICT: Final = frozenset({"/settings", "/left/target", "/right/target"})
 
 # Convert dataclass payloads in the writer thread, not on the event loop.
 _CONVERTERS: Final[dict[type, Callable[[Any], dict[str, Any]]]] = {
@@ -675,6 +882,8 @@ class Recorder:
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._sequence: dict[int, int] = {}
+        self._last_time: dict[int, int] = {}  # per channel, the last log time written
+        self._reordered = 0
         self._final: RecorderStats | None = None
         self._close_lock = threading.Lock()
 
@@ -709,6 +918,7 @@ class Recorder:
             sanitized=self._sanitized,
             queue_high_water=self._high_water,
             error=self._error,
+            reordered=self._reordered,
         )
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -874,6 +1084,7 @@ class Recorder:
         channel_id = writer.add_channel(topic, "json", schema_id)
         self._channels[topic] = channel_id
         self._sequence[channel_id] = 0
+        self._last_time[channel_id] = 0
         return channel_id
 
     def _encode(self, message: Any) -> bytes | None:
@@ -900,7 +1111,14 @@ class Recorder:
             channel_id = self._channel(writer, topic)
             sequence = self._sequence[channel_id]
             t = self.clock.to_wall_ns(log_time_ns)
+            last = self._last_time[channel_id]
+            if 0 <= t < last:  # (a negative time stays an error)
+                # Log times never go back within a channel (readers and Foxglove's timeline
+                # assume it); the payload keeps the event's own times.
+                self._reordered += 1
+                t = last
             writer.add_message(channel_id, sequence, t, t, data)
+            self._last_time[channel_id] = t
         except (ValueError, TypeError, OverflowError, struct.error):
             # A log time outside 0..2**64 ns, a non-integer time, or more than 65 535 topics:
             # this message cannot be written; the recording goes on.
@@ -919,12 +1137,32 @@ class Recorder:
         converter = _CONVERTERS.get(type(message))
         if converter is None:
             self._add(writer, topic, message, log_time_ns)
+            if isinstance(message, dict) and topic in _DERIVED_FROM_DICT:
+                self._derive_from_dict(writer, topic, message, log_time_ns)
             return
         self._add(writer, topic, converter(message), log_time_ns)
+        self._derive(writer, topic, message, log_time_ns)
+
+    def _derive(self, writer: McapWriter, topic: str, message: Any, log_time_ns: int) -> None:
+        """The Foxglove messages derived from a recorded one (see the module docstring)."""
         if isinstance(message, Telemetry) and topic.endswith("/telemetry"):
             arm = topic[1 : -len("/telemetry")]
             tcp = pose_in_frame(message.tcp_pose, f"base_{arm}", self.clock.to_wall_ns(log_time_ns))
             self._add(writer, f"/{arm}/tcp", tcp, log_time_ns)
+
+    def _derive_from_dict(
+        self, writer: McapWriter, topic: str, message: dict[str, Any], log_time_ns: int
+    ) -> None:
+        try:
+            t = self.clock.to_wall_ns(log_time_ns)
+            if topic == "/settings":
+                derived = scene_messages(str(message["toml"]), t)
+            else:
+                derived = target_markers(topic[1 : -len("/target")], message, t)
+        except Exception:  # noqa: BLE001 - a payload it cannot read: no markers, no failure
+            return
+        for derived_topic, payload in derived:
+            self._add(writer, derived_topic, payload, log_time_ns)
 
     def _write_recorder_stats(self, writer: McapWriter) -> None:
         now = time.monotonic_ns()
@@ -936,5 +1174,6 @@ class Recorder:
             "sanitized": self._sanitized,
             "queued": len(self._queue),
             "queue_high_water": self._high_water,
+            "reordered": self._reordered,
         }
         self._add(writer, RECORDER_TOPIC, payload, now)

@@ -14,7 +14,14 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from teleop.errors import ConfigError
 
@@ -110,6 +117,40 @@ class ArmSettings(_Model):
     gripper: Literal["none", "robotiq", "tool_do"] = "robotiq"
     gripper_speed: Annotated[int, Field(ge=0, le=255)] = 255
     gripper_force: Annotated[int, Field(ge=0, le=255)] = 100
+    # Where the arm's base frame sits in the cell's world frame: [x, y, z, rx, ry, rz], metres
+    # and a rotation vector (radians). Only the recording uses it (Foxglove's transform tree
+    # world -> base_<arm>); the default per arm is in DEFAULT_BASE_POSES.
+    base_pose: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @field_validator("base_pose", mode="before")
+    @classmethod
+    def _check_base_pose(cls, value: Any) -> Any:
+        """Six finite numbers; x, y, z within MAX_BASE_OFFSET_M; a rotation of at most pi."""
+        if (
+            not isinstance(value, list | tuple)
+            or len(value) != 6
+            or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                for v in value
+            )
+        ):
+            raise ValueError(
+                "expected [x, y, z, rx, ry, rz]: six finite numbers, metres and a rotation "
+                "vector in radians"
+            )
+        x, y, z, rx, ry, rz = (float(v) for v in value)
+        if max(abs(x), abs(y), abs(z)) > MAX_BASE_OFFSET_M:
+            raise ValueError(
+                f"x, y and z are metres from the world origin and must be within "
+                f"+-{MAX_BASE_OFFSET_M:g} m"
+            )
+        angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+        if angle > math.pi + 1e-9:
+            raise ValueError(
+                f"rx, ry, rz is a rotation vector in radians; its length ({angle:.4f}) must "
+                "be at most pi"
+            )
+        return (x, y, z, rx, ry, rz)
 
     @model_validator(mode="after")
     def _check(self) -> ArmSettings:
@@ -119,13 +160,25 @@ class ArmSettings(_Model):
 
 
 DEFAULT_ARM_HOSTS = {"left": "127.0.0.1", "right": "127.0.0.2"}  # the built-in simulators
+# The arms side by side, 0.8 m apart along the world x axis, bases level and facing +y (so the
+# default workspace boxes, x -0.4..0.4 in each base frame, touch but do not overlap).
+DEFAULT_BASE_POSES: dict[str, tuple[float, float, float, float, float, float]] = {
+    "left": (-0.4, 0.0, 0.0, 0.0, 0.0, 0.0),
+    "right": (0.4, 0.0, 0.0, 0.0, 0.0, 0.0),
+}
+MAX_BASE_OFFSET_M = 10.0
+MIN_BASE_DISTANCE_M = 0.1  # a UR3e base is 128 mm across
 
 
 class ArmsSettings(_Model):
     """Both arms; the left hand drives the left arm. An arm's host defaults per arm."""
 
-    left: ArmSettings = ArmSettings(host=DEFAULT_ARM_HOSTS["left"])
-    right: ArmSettings = ArmSettings(host=DEFAULT_ARM_HOSTS["right"])
+    left: ArmSettings = ArmSettings(
+        host=DEFAULT_ARM_HOSTS["left"], base_pose=DEFAULT_BASE_POSES["left"]
+    )
+    right: ArmSettings = ArmSettings(
+        host=DEFAULT_ARM_HOSTS["right"], base_pose=DEFAULT_BASE_POSES["right"]
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -138,7 +191,9 @@ class ArmsSettings(_Model):
         for arm, host in DEFAULT_ARM_HOSTS.items():
             table = filled.get(arm)
             if isinstance(table, dict) and "host" not in table:
-                filled[arm] = {**table, "host": host}
+                table = filled[arm] = {**table, "host": host}
+            if isinstance(table, dict) and "base_pose" not in table:
+                filled[arm] = {**table, "base_pose": DEFAULT_BASE_POSES[arm]}
         return filled
 
     @model_validator(mode="after")
@@ -148,6 +203,12 @@ class ArmsSettings(_Model):
             and self.left.host == self.right.host
         ):
             raise ValueError(f"left and right arms share the host {self.left.host!r}")
+        distance = math.dist(self.left.base_pose[:3], self.right.base_pose[:3])
+        if distance < MIN_BASE_DISTANCE_M:
+            raise ValueError(
+                f"left.base_pose and right.base_pose put the two bases {distance:.3f} m apart; "
+                f"they must be at least {MIN_BASE_DISTANCE_M:g} m apart (x, y, z in metres)"
+            )
         return self
 
 

@@ -105,7 +105,10 @@ def _payload(topic: str, i: int) -> dict[str, Any]:
 def test_round_trip_every_topic(tmp_path: Path) -> None:
     """N messages recorded on every topic read back as exactly N per topic, payloads equal."""
     path = tmp_path / "s.mcap"
-    topics = [t for t in TOPICS if t != RECORDER_TOPIC] + ["/custom/thing"]
+    derived = {"/tf", "/scene"} | {
+        f"/{a}/{k}" for a in ("left", "right") for k in ("target_pose", "palm")
+    }
+    topics = [t for t in TOPICS if t != RECORDER_TOPIC and t not in derived] + ["/custom/thing"]
     n = 40
     rec = Recorder(path, metadata={"operator": "test"})
     rec.start()
@@ -119,6 +122,12 @@ def test_round_trip_every_topic(tmp_path: Path) -> None:
         got.setdefault(topic, []).append(payload)
     for topic in topics:
         assert got[topic] == [_payload(topic, i) for i in range(n)], topic
+    # Derived: two transforms and a scene per /settings, a target pose and a palm per target.
+    assert {t: len(got[t]) for t in derived} == {t: 2 * n if t == "/tf" else n for t in derived}
+    assert (
+        got["/left/palm"][3]["pose"]["position"]["x"]
+        == _payload("/left/target", 3)["hand_position"][0]
+    )
     assert stats.written == sum(len(v) for v in got.values())
     assert stats.bytes == path.stat().st_size
     with path.open("rb") as f:
