@@ -596,7 +596,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "source", metavar="RECORDING", help="a session .mcap, or a tracking recording .jsonl[.gz]"
     )
-    p.add_argument("--config", metavar="FILE", help=config_help)
+    p.add_argument(
+        "--settings",
+        "--config",
+        dest="config",
+        metavar="FILE",
+        help="replay with this settings file (default: the session's recorded settings; for a "
+        "JSON-lines recording ./settings.toml if present, else the built-in defaults)",
+    )
     p.add_argument(
         "--realtime", action="store_true", help="keep the recorded timing (else: at full speed)"
     )

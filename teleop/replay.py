@@ -1,6 +1,6 @@
 """`teleop replay`: feed recorded tracking frames through the pure pipeline, offline.
 
-    teleop replay SESSION.mcap | RECORDING.jsonl[.gz] [--config FILE] [--realtime] [--out FILE]
+    teleop replay SESSION.mcap | RECORDING.jsonl[.gz] [--settings FILE] [--realtime] [--out FILE]
 
 Sources:
 
@@ -15,13 +15,16 @@ Sources:
   :func:`teleop.tracking.parse_message` and :class:`~teleop.tracking.FrameValidator` exactly
   as in the live client; invalid lines are counted by reason, header and event lines skipped.
 
-What runs: :func:`teleop.pipeline.build_engine` from the settings (``--config FILE``, else
-``./settings.toml`` when present, else the built-in defaults: the rule of ``teleop run``) and the
-calibrations of ``mapping.calibration_dir``; no arms, no sockets, no event loop. Time: the
-device timestamps drive ``now`` (``now = 1 s + device time since the first frame``; a sequence
-restart continues 10 ms after the last frame), the watchdog is ticked on a 5 ms grid between
-frames as the daemon's watchdog task does, and the frames run as fast as possible — or, with
-``realtime=True``, each frame waits until its recorded time has come on the wall clock.
+What runs: :func:`teleop.pipeline.build_engine` from the settings and the calibrations of
+``mapping.calibration_dir``. The settings: ``--settings FILE`` when given; else, for an MCAP
+session, the settings it was recorded with (its ``/settings`` channel); else (a JSON-lines
+recording, or a session without a readable ``/settings``) ``./settings.toml`` when present, else
+the built-in defaults, the rule of ``teleop run``. The summary's ``settings`` line says which.
+No arms, no sockets, no event loop. Time: the device timestamps drive ``now`` (``now = 1 s +
+device time since the first frame``; a sequence restart continues 10 ms after the last frame),
+the watchdog is ticked on a 5 ms grid between frames as the daemon's watchdog task does, and
+the frames run as fast as possible — or, with ``realtime=True``, each frame waits until its
+recorded time has come on the wall clock.
 
 The arms are ideal followers: before the first frame and after every frame each arm reports,
 through :meth:`Engine.on_telemetry`, a TCP pose equal to its last target (home before the first
@@ -50,6 +53,7 @@ import math
 import struct
 import sys
 import time
+import tomllib
 import zlib
 from collections import Counter
 from collections.abc import Iterator
@@ -71,11 +75,11 @@ from teleop.arms.base import (
 )
 from teleop.calibration import Similarity
 from teleop.engine import Engine, EngineOutput
-from teleop.errors import FrameError, RecordingError
+from teleop.errors import ConfigError, FrameError, RecordingError
 from teleop.frames import ARM_NAMES, ArmName, Frame, Hand, HandType, Pose, Vec3
 from teleop.pipeline import build_engine, frame_limits
 from teleop.recorder import Recorder
-from teleop.settings import Settings, load_settings, settings_to_toml
+from teleop.settings import Settings, load_settings, settings_from_dict, settings_to_toml
 from teleop.tracking import DeviceEvent, FrameLimits, FrameValidator, Header, parse_message
 from teleop.watchdog import Transition
 
@@ -83,8 +87,10 @@ __all__ = [
     "ReplaySummary",
     "Replayer",
     "SourceFrames",
+    "choose_settings",
     "format_summary",
     "open_source",
+    "recorded_settings",
     "replay",
     "run_replay",
 ]
@@ -478,6 +484,7 @@ class Replayer:
         self._next_tick = START_S
         self._wall_start: float | None = None
         self._recorded = 0
+        self._last_mapped_ns = 0
 
     # -- clock -----------------------------------------------------------------------------
 
@@ -527,7 +534,12 @@ class Replayer:
         self._transitions(out.transitions)
         self._telemetry(now)
         if self.recorder is not None:
-            self._record(frame, out, frame.received_ns + spent)
+            # The replay clock's mapped time: the frame's time plus the engine time measured
+            # now, never before the previous frame's (a slow first frame, engine warm-up, put
+            # it up to 5.8 ms after the next frame's).
+            mapped_ns = max(frame.received_ns + spent, self._last_mapped_ns)
+            self._last_mapped_ns = mapped_ns
+            self._record(frame, out, mapped_ns)
         return out
 
     def _tick_until(self, now: float) -> None:
@@ -667,12 +679,75 @@ class _Progress:
             self._stream.flush()
 
 
-def _settings(config: str | None) -> tuple[Settings, str]:
+RECORDED_SETTINGS_SCAN: Final = 10_000  # messages read at most to find /settings
+
+
+def recorded_settings(path: Path) -> str | None:
+    """The TOML text of an MCAP session's ``/settings`` channel, or None (not MCAP, no such
+    message among the first messages, or a file that cannot be read that far)."""
+    try:
+        with path.open("rb") as f:
+            if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                return None
+            f.seek(0)
+            channels: dict[int, str] = {}
+            messages = 0
+            for record in StreamReader(f, validate_crcs=False, record_size_limit=1 << 30).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Message):
+                    if channels.get(record.channel_id) == "/settings":
+                        return str(json.loads(record.data)["toml"])
+                    messages += 1
+                    if messages >= RECORDED_SETTINGS_SCAN:
+                        return None
+    except (
+        OSError,
+        McapError,
+        struct.error,
+        ValueError,
+        EOFError,
+        zlib.error,
+        KeyError,
+        TypeError,
+    ):
+        return None
+    return None
+
+
+def choose_settings(
+    config: str | None, source: Path | None = None
+) -> tuple[Settings, str, list[str]]:
+    """The replay's settings, a one-line description of where they came from, and notes.
+
+    ``config`` (``--settings FILE``) wins; else the settings recorded in the session
+    ``source``; else ``./settings.toml``, else the built-in defaults. Recorded settings that do
+    not validate with this version (a key renamed since) fall back to the next rule, with a
+    note saying why. Raises ConfigError for a bad ``config`` file.
+    """
+    notes: list[str] = []
     if config is not None:
-        return load_settings(config), config
+        return load_settings(config), f"{config} (--settings)", notes
+    if source is not None:
+        text = recorded_settings(source)
+        if text is not None:
+            try:
+                data = tomllib.loads(text)
+                return (
+                    settings_from_dict(data, source="recorded settings"),
+                    "recorded in the session (/settings)",
+                    notes,
+                )
+            except (tomllib.TOMLDecodeError, ConfigError) as exc:
+                first = str(exc).splitlines()[-1].strip()
+                notes.append(
+                    f"the session's recorded settings do not validate with this version "
+                    f"({first}); replayed with the settings below instead (pass --settings "
+                    "FILE to choose)"
+                )
     if Path(DEFAULT_CONFIG).is_file():
-        return load_settings(DEFAULT_CONFIG), f"./{DEFAULT_CONFIG}"
-    return Settings(), "built-in defaults"
+        return load_settings(DEFAULT_CONFIG), f"./{DEFAULT_CONFIG}", notes
+    return Settings(), "built-in defaults", notes
 
 
 def _calibrations(settings: Settings) -> dict[ArmName, Similarity | None]:
@@ -733,12 +808,12 @@ def replay(
         bar.done()
         summary = _summarize(src, replayer, settings_source, time.monotonic() - wall0)
         if replayer.processed and src.recorded_settings is not None:
-            if src.recorded_settings.strip() != settings_to_toml(settings).strip():
+            if not _same_settings(src.recorded_settings, settings):
                 summary.notes.append(
                     "the session was recorded with other settings than the replay's "
-                    f"({settings_source}); they are in its /settings channel (mcap cat "
-                    "--json SESSION.mcap --topics /settings): save them and pass --config to "
-                    "replay with the same ones"
+                    f"({settings_source}); run teleop replay without --settings to replay "
+                    "with the recorded ones (teleop check-config prints a file's effective "
+                    "settings, to compare)"
                 )
     finally:
         bar.done()
@@ -765,6 +840,14 @@ def replay(
         raise RecordingError(message)
     assert summary is not None
     return summary
+
+
+def _same_settings(recorded_toml: str, settings: Settings) -> bool:
+    """Whether recorded settings (TOML) are ``settings`` (as values, whatever the text)."""
+    try:
+        return settings_from_dict(tomllib.loads(recorded_toml)) == settings
+    except (tomllib.TOMLDecodeError, ConfigError):
+        return False
 
 
 def _jsonable(obj: Any) -> Any:
@@ -909,7 +992,7 @@ def run_replay(
     Raises RecordingError (exit 1 in the CLI) for an unusable source or output, ConfigError
     (exit 2) for bad settings.
     """
-    settings, settings_source = _settings(config)
+    settings, settings_source, notes = choose_settings(config, Path(source))
     summary = replay(
         Path(source),
         settings,
@@ -918,6 +1001,7 @@ def run_replay(
         out=out,
         progress=progress,
     )
+    summary.notes[:0] = notes
     sys.stdout.write(format_summary(summary))
     sys.stdout.flush()
     if summary.out_error:
