@@ -1911,7 +1911,7 @@ def _show_log_tail(path: Path, lines: int = 15) -> None:
         text = path.read_text(encoding="utf-8").splitlines()
     except OSError:
         return
-    wanted = [ln for ln in text if '"safety transition"' in ln or '"level": "warning"' in ln]
+    wanted = [ln for ln in text if '"safety.transition"' in ln or '"level": "warning"' in ln]
     for line in (wanted or text)[-lines:]:
         progress(f"    | {line}")
 

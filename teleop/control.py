@@ -396,7 +396,7 @@ class ControlServer:
             if isinstance(exc, OSError):
                 raise ControlError(f"cannot create control socket {str(path)!r}: {exc}") from exc
             raise
-        log.info("control socket listening on %s", path)
+        log.info("control.listening", extra={"path": str(path)})
 
     async def close(self) -> None:
         """Stop serving, end open connections and remove the socket file. Idempotent."""
@@ -432,7 +432,7 @@ class ControlServer:
         except (ConnectionRefusedError, FileNotFoundError):
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(path)  # stale: nobody listens
-            log.info("removed stale control socket %s", path)
+            log.info("control.stale_socket_removed", extra={"path": str(path)})
             return
         except (TimeoutError, OSError) as exc:
             raise ControlError(
@@ -491,7 +491,7 @@ class ControlServer:
         try:
             creds = _peer_credentials(writer)
         except OSError as exc:
-            log.warning("control connection refused: peer credentials unknown (%s)", exc)
+            log.warning("control.refused", extra={"why": f"peer credentials unknown ({exc})"})
             return "permission denied: the peer's credentials cannot be read"
         if creds is None:
             return None
@@ -500,7 +500,7 @@ class ControlServer:
             return None
         if self._gid is not None and (gid == self._gid or self._gid in _process_groups(pid)):
             return None
-        log.warning("control connection refused: peer uid %d is not the daemon's user", uid)
+        log.warning("control.refused", extra={"why": "peer is not the daemon's user", "uid": uid})
         if self._gid is not None:
             return (
                 f"permission denied: uid {uid} is neither the daemon's user nor in the "
@@ -560,10 +560,10 @@ class ControlServer:
         try:
             cmd = parse_request(line)
         except RequestError as exc:
-            log.debug("control: malformed request refused: %s", exc)
+            log.debug("control.malformed_request", extra={"error": str(exc)})
             return _error(str(exc))
         except Exception as exc:  # a bug in the parser must not end the connection
-            log.exception("control: cannot parse a request")
+            log.exception("control.parse_failed")
             return _error(f"internal error parsing the request: {type(exc).__name__}")
         try:
             result = self._handler(cmd)
@@ -571,13 +571,15 @@ class ControlServer:
                 async with asyncio.timeout(self.handler_timeout_s):
                     result = await result
         except TimeoutError:
-            log.error("control command %r: handler did not answer in time", cmd)
+            log.error("control.handler_timeout", extra={"cmd": cmd})
             return _error(f"the daemon did not answer {cmd!r} within {self.handler_timeout_s:g} s")
         except Exception as exc:  # the daemon keeps serving; the operator sees the error
-            log.exception("control command %r failed", cmd)
+            log.exception("control.command_failed", extra={"cmd": cmd})
             return _error(f"internal error handling {cmd!r}: {type(exc).__name__}: {exc}")
         if not isinstance(result, Mapping):
-            log.error("control handler returned %r for %r", type(result).__name__, cmd)
+            log.error(
+                "control.bad_handler_result", extra={"cmd": cmd, "type": type(result).__name__}
+            )
             return _error(f"internal error handling {cmd!r}: handler returned no mapping")
         response = dict(result)
         response["ok"] = bool(response.get("ok", False))
@@ -591,7 +593,7 @@ class ControlServer:
         try:
             data = json.dumps(response, separators=(",", ":"), allow_nan=False)
         except (TypeError, ValueError) as exc:
-            log.error("control response not JSON-able: %s", exc)
+            log.error("control.response_not_json", extra={"error": str(exc)})
             data = json.dumps(_error(f"internal error: response is not JSON-able ({exc})"))
         writer.write(data.encode("utf-8") + b"\n")
         async with asyncio.timeout(self.write_timeout_s):

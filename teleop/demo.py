@@ -5,16 +5,32 @@ processes on loopback, runs the daemon in this process for ``duration_s`` second
 simulated operator performs a scripted bimanual session, stops everything in order and prints
 what was measured (and the toolkit's analysis of the recorded session). The operator console
 is up for the whole session: its URL (with the token) is printed when the daemon has started.
+
+The report tells the truth about the session. The script (the ``demo`` motion) keeps both
+hands in view and never gestures a halt, so once the arms are in RUN, any HALT, FREEZE or
+PROTECTIVE_STOP before the demo asks the daemon to stop was not planned: each is printed on
+stderr as a warning with its cause as it happens, and the demo exits 1 (so it does when the
+arms never reach RUN, when the daemon ends early or faults, or when the analysis fails). A
+SIGINT/SIGTERM stop is not a failure: the exit code is the daemon's. The figures computed
+here (tracking error) leave out the telemetry outside RUN and the first second after each
+entry into RUN, and say why when too little is left; the toolkit's analysis does the same
+with its own windows and prints no confidence interval for fewer than 10 samples.
+
+Without ``--keep`` the work folder (recording, logs) is removed at the end; after a run that
+did not go as planned, the daemon's last warnings are printed first.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
+import re
 import shutil
 import sys
 import tempfile
 import time
 from contextlib import ExitStack
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
@@ -22,7 +38,7 @@ from urllib.parse import urlparse
 import numpy as np
 
 from teleop.frames import ARM_NAMES
-from teleop.logs import configure_logging
+from teleop.logs import capture_native_output, configure_logging
 from teleop.service import Service, _make_runner, tracking_stats
 from teleop.settings import Settings, load_settings
 from teleop.sim.processes import SimProcess
@@ -54,7 +70,54 @@ def _progress(message: str) -> None:
     print(f"demo: {message}", file=sys.stderr, flush=True)
 
 
-async def _drive(service: Service, duration_s: float) -> bool:
+def _warn(message: str) -> None:
+    print(f"demo: WARNING: {message}", file=sys.stderr, flush=True)
+
+
+# How Service._apply words a transition in `metrics.recent_transitions`.
+_TRANSITION = re.compile(r"^(?P<arm>\w+): (?P<src>\w+) -> (?P<dst>\w+) \((?P<cause>.*)\)$")
+# Settle time after entering RUN left out of the demo's own figures (re-anchoring, the servo
+# catching up); the first second of the session was left out for the same reason before.
+SETTLE_S = 1.0
+MIN_SAMPLES = 10
+
+
+@dataclass
+class _Watch:
+    """The daemon's safety transitions as the session goes, judged against the script."""
+
+    t0: float = field(default_factory=time.monotonic)
+    seen: int = 0
+    reached_run: set[str] = field(default_factory=set)
+    unplanned: list[str] = field(default_factory=list)
+    at_shutdown: list[str] = field(default_factory=list)
+
+    def poll(self, service: Service, *, stopping: bool) -> None:
+        """Take the transitions since the last call (on the loop thread, as `_apply` runs)."""
+        m = service.metrics
+        new = m.transitions - self.seen
+        if new <= 0:
+            return
+        recent = list(m.recent_transitions)
+        if new > len(recent):
+            self._unplanned(f"{new - len(recent)} safety transitions went by unseen")
+        self.seen = m.transitions
+        at = time.monotonic() - self.t0
+        for text in recent[-new:]:
+            match = _TRANSITION.match(text)
+            if match is not None and match["dst"] == "RUN":
+                self.reached_run.add(match["arm"])
+            elif stopping or service._stop.is_set():  # the shutdown's own (signal, fault)
+                self.at_shutdown.append(text)
+            else:
+                self._unplanned(f"at {at:.1f} s: {text}")
+
+    def _unplanned(self, message: str) -> None:
+        self.unplanned.append(message)
+        _warn(f"not planned: {message}")
+
+
+async def _drive(service: Service, duration_s: float, watch: _Watch) -> bool:
     """Run the daemon for the duration; True when it ran to the end (not signalled/faulted)."""
     task = asyncio.create_task(service.run(), name="daemon")
     started = asyncio.create_task(service.started.wait())
@@ -63,9 +126,11 @@ async def _drive(service: Service, duration_s: float) -> bool:
     # The console's URL with its token is printed by the daemon as it starts
     # (teleop.console.actions.start_console); the console is up until the session ends.
     t0 = time.monotonic()
+    watch.t0 = t0
     next_report = t0 + 5.0
     while not task.done() and time.monotonic() - t0 < duration_s:
         await asyncio.wait({task}, timeout=0.1)
+        watch.poll(service, stopping=False)
         if time.monotonic() >= next_report:
             next_report += 5.0
             m = service.metrics
@@ -75,8 +140,10 @@ async def _drive(service: Service, duration_s: float) -> bool:
                 f"state {service.engine.watchdog.overall_state().value}"
             )
     completed = not task.done()
+    watch.poll(service, stopping=False)  # everything up to the demo's own stop request
     service.request_stop("demo finished" if completed else "stopped")
     await task
+    watch.poll(service, stopping=True)
     return completed and service.exit_code == 0
 
 
@@ -87,17 +154,28 @@ def run_demo(
     keep: str | None = None,
     verbose: bool = False,
 ) -> int:
-    """Run the demo; the exit code is the daemon's (0 after a clean run)."""
+    """Run the demo; 0 after a session that ran as planned (or was stopped by a signal and
+    stopped cleanly), 1 otherwise (see the module docstring)."""
     workdir = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="teleop-demo-"))
+    try:
+        return _run_in(workdir, duration_s, config, keep is not None, verbose)
+    finally:
+        if not keep:
+            shutil.rmtree(workdir, ignore_errors=True)
+
+
+def _run_in(workdir: Path, duration_s: float, config: str | None, keep: bool, verbose: bool) -> int:
     workdir.mkdir(parents=True, exist_ok=True)
     settings = _demo_settings(config, workdir)
-    log_file = open(workdir / "daemon.log", "w", encoding="utf-8")  # noqa: SIM115
+    log_path = workdir / "daemon.log"
+    log_file = open(log_path, "w", encoding="utf-8")  # noqa: SIM115
     configure_logging(
         settings.logging.level,
         "json" if not verbose else "auto",
         stream=None if verbose else log_file,
     )
     url = urlparse(settings.tracking.url)
+    watch = _Watch()
     _progress(f"starting simulators (work dir {workdir})")
     try:
         with ExitStack() as stack:
@@ -144,21 +222,68 @@ def run_demo(
                 f"UR controllers on {settings.arms.left.host} and {settings.arms.right.host}"
             )
             _progress(f"running the daemon for {duration_s:.0f} s")
-            with _make_runner(settings) as runner:
+            # ur_rtde's native prints become `ur_rtde.output` lines of the daemon's log.
+            with capture_native_output(), _make_runner(settings) as runner:
                 service = Service(settings)
-                completed = runner.run(_drive(service, duration_s))
+                completed = runner.run(_drive(service, duration_s, watch))
             for sim in sims:  # all at once; the ExitStack then waits for each
                 sim.signal_stop()
         _progress("simulators stopped")
     finally:
         log_file.close()
+    signalled = service._stop_reason in ("SIGINT", "SIGTERM")
+    problems = list(watch.unplanned)
+    if not signalled:
+        if not completed:
+            problems.append(
+                f"the daemon ended before the {duration_s:.0f} s were over "
+                f"(exit code {service.exit_code}, reason: {service._stop_reason or 'fault'})"
+            )
+        for arm in ARM_NAMES:
+            if arm not in watch.reached_run:
+                problems.append(f"the {arm} arm never reached RUN")
     _print_summary(service)
     if completed and service.session_path is not None:
-        _print_analysis(service.session_path)
-    print(f"\nsession recording: {service.session_path}\nlogs: {workdir / 'daemon.log'}")
-    if not keep and not completed:
-        shutil.rmtree(workdir, ignore_errors=True)
-    return service.exit_code or 0
+        if not _print_analysis(service.session_path):
+            problems.append("the recorded session could not be analysed")
+    elif signalled:
+        print(f"\nstopped by {service._stop_reason}: no analysis of the partial session")
+    _print_verdict(problems, log_path)
+    if keep:
+        print(f"\nsession recording: {service.session_path}\nlogs: {log_path}")
+    else:
+        print("\nwork folder removed (pass --keep DIR to keep the recording and the logs)")
+    if service.exit_code:
+        return service.exit_code
+    return 1 if problems and not signalled else 0
+
+
+def _print_verdict(problems: list[str], log_path: Path) -> None:
+    """Say whether the session ran as planned; if not, why, with the daemon's last warnings."""
+    if not problems:
+        print("\nthe session ran as planned: both arms in RUN from the first frames to the end")
+        return
+    print("\nWARNING: the session did not run as planned; figures above cover RUN only:")
+    for problem in problems:
+        print(f"  - {problem}")
+    for problem in problems:
+        _warn(problem)
+    warnings = []
+    try:
+        for raw in log_path.read_text(encoding="utf-8").splitlines():
+            try:
+                entry = json.loads(raw)
+            except ValueError:
+                continue
+            if isinstance(entry, dict) and entry.get("level") in ("warning", "error"):
+                warnings.append(entry)
+    except OSError:
+        return
+    if warnings:
+        print("  the daemon's last warnings and errors:")
+        for entry in warnings[-8:]:
+            fields = {k: v for k, v in entry.items() if k not in ("event", "level", "timestamp")}
+            print(f"    {entry['level']:<7} {entry.get('event')}  {json.dumps(fields)[:200]}")
 
 
 def _print_summary(service: Service) -> None:
@@ -175,8 +300,32 @@ def _print_summary(service: Service) -> None:
     print(f"  inter-arm skew       {_stats(list(m.skew_ms))}")
 
 
-def tracking_error_mm(session: Any, arm: str) -> tuple[np.ndarray, float] | None:
-    """|TCP - commanded target| (mm) at each telemetry sample after the first second.
+def run_mask(session: Any, arm: str, t_ns: np.ndarray, settle_s: float = SETTLE_S) -> np.ndarray:
+    """True at the times (``t_ns``, monotonic ns) when ``arm`` had been in RUN for at least
+    ``settle_s``, from the recorded ``/safety`` transitions (before the first one an arm is
+    not in RUN: the daemon starts in FREEZE or HALT)."""
+    events = sorted(
+        (ev for ev in session.safety if ev.get("arm") == arm and "at_ns" in ev),
+        key=lambda ev: int(ev["at_ns"]),
+    )
+    mask = np.zeros(t_ns.shape, dtype=bool)
+    entered: int | None = None
+    for ev in events:
+        at = int(ev["at_ns"])
+        if ev.get("to") == "RUN":
+            if entered is None:
+                entered = at
+        elif entered is not None:
+            mask |= (t_ns >= entered + settle_s * 1e9) & (t_ns < at)
+            entered = None
+    if entered is not None:
+        mask |= t_ns >= entered + settle_s * 1e9
+    return mask
+
+
+def tracking_error_mm(session: Any, arm: str) -> tuple[np.ndarray, float] | str:
+    """|TCP - commanded target| (mm) at each telemetry sample while the arm was in RUN (from
+    one second after it entered RUN), with the lag used (s); or why it cannot be computed.
 
     The target is the mapped hand path (after clamp and motion limits), interpolated at the
     telemetry read times and shifted by the lag that best aligns the two paths (returned, s),
@@ -184,38 +333,46 @@ def tracking_error_mm(session: Any, arm: str) -> tuple[np.ndarray, float] | None
     """
     data = session.arms[arm]
     targets, telemetry = data.targets, data.telemetry
-    if len(targets) < 10 or len(telemetry) < 10:
-        return None
+    if len(targets) < MIN_SAMPLES or len(telemetry) < MIN_SAMPLES:
+        return f"{len(targets)} targets, {len(telemetry)} telemetry samples recorded"
     t_target = targets.frame_received_ns / 1e9
-    t_tcp = telemetry.read_ns / 1e9
-    keep = t_tcp > t_tcp[0] + 1.0
-    if keep.sum() < 10:
-        return None
+    keep = run_mask(session, arm, np.asarray(telemetry.read_ns, dtype=np.int64))
+    if keep.sum() < MIN_SAMPLES:
+        why = (
+            "the arm never reached RUN"
+            if not any(ev.get("arm") == arm and ev.get("to") == "RUN" for ev in session.safety)
+            else f"{int(keep.sum())} telemetry samples in RUN (>= {SETTLE_S:g} s after entering it)"
+        )
+        return f"{why}; at least {MIN_SAMPLES} needed"
+    t_tcp = telemetry.read_ns[keep] / 1e9
+    tcp = telemetry.tcp_pose[keep, :3]
     best: tuple[np.ndarray, float] | None = None
     for lag_ms in range(0, 201, 2):
-        shifted = t_tcp[keep] - lag_ms / 1e3
+        shifted = t_tcp - lag_ms / 1e3
         ref = np.stack([np.interp(shifted, t_target, targets.pose[:, i]) for i in range(3)], 1)
-        err = np.linalg.norm(telemetry.tcp_pose[keep, :3] - ref, axis=1) * 1e3
+        err = np.linalg.norm(tcp - ref, axis=1) * 1e3
         if best is None or float(np.mean(err)) < float(np.mean(best[0])):
             best = (err, lag_ms / 1e3)
+    assert best is not None
     return best
 
 
-def _print_analysis(path: Path) -> None:
+def _print_analysis(path: Path) -> bool:
+    """The demo's tracking error and the toolkit's report; False when analysis failed."""
     from teleop.toolkit.report import analyze, format_report
     from teleop.toolkit.session import load_session
 
     try:
         session = load_session(path)
         report: Any = analyze(session)
-    except Exception as exc:  # the demo still succeeded; say why there is no analysis
+    except Exception as exc:  # noqa: BLE001 - say why there is no analysis
         print(f"\nanalysis failed: {exc}")
-        return
-    print("  tracking error (mapped hand path vs simulated TCP, at the best-aligning lag):")
+        return False
+    print("  tracking error (mapped hand path vs simulated TCP, at the best-aligning lag, in RUN):")
     for arm in ARM_NAMES:
         result = tracking_error_mm(session, arm)
-        if result is None:
-            print(f"    {arm:<5}  n/a (too little data)")
+        if isinstance(result, str):
+            print(f"    {arm:<5}  cannot be computed: {result}")
             continue
         err, lag = result
         print(
@@ -224,3 +381,4 @@ def _print_analysis(path: Path) -> None:
         )
     print()
     print(format_report(report))
+    return True

@@ -63,7 +63,7 @@ def set_thread_priority(priority: int, *, reset_on_fork: bool = True) -> str | N
             reason = f"could not set real-time priority: {exc}"
     if not _warned.is_set():
         _warned.set()
-        log.info("real-time priority not set", priority=priority, reason=reason)
+        log.info("realtime.not_set", priority=priority, reason=reason)
     return reason
 
 
@@ -76,7 +76,7 @@ def reset_thread_priority() -> None:
     try:
         setter(0, other, os.sched_param(0))
     except OSError as exc:  # pragma: no cover - lowering a priority is always allowed
-        log.warning("could not reset the thread's priority", error=str(exc))
+        log.warning("realtime.reset_failed", error=str(exc))
 
 
 @contextmanager
@@ -143,7 +143,7 @@ def adopt_new_native_threads(priority: int) -> Iterator[set[int]]:
                 except OSError as exc:  # gone already, or no permission: say so once
                     if not _warned.is_set():
                         _warned.set()
-                        log.info("real-time priority not set", thread=tid, reason=str(exc))
+                        log.info("realtime.not_set", thread=tid, reason=str(exc))
 
 
 def thread_priority() -> tuple[str, int]:

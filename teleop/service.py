@@ -240,7 +240,7 @@ class Service:
         """Start a graceful stop (idempotent)."""
         if not self._stop.is_set():
             self._stop_reason = reason
-            log.info("stop requested", reason=reason)
+            log.info("service.stop_requested", reason=reason)
             self._stop.set()
 
     def status(self) -> dict[str, Any]:
@@ -284,7 +284,9 @@ class Service:
                 # Latched before any arm can run: an operator resume is needed first.
                 result = self.engine.on_operator("halt", self._now())
                 self._apply(list(result.transitions))
-                log.warning("started halted: nothing moves until an operator resume")
+                log.warning(
+                    "service.started_halted", detail="nothing moves until an operator resume"
+                )
             self._start_writers(loop)
             self._start_grippers()
             control = ControlServer(
@@ -296,7 +298,7 @@ class Service:
             await control.start()
             self.console = await start_console(self)
             log.info(
-                "daemon started",
+                "service.started",
                 control=self.control_path,
                 session=str(self.session_path) if self.session_path else None,
                 tracking=self.settings.tracking.url,
@@ -313,7 +315,7 @@ class Service:
                     tg.create_task(self._guard(self._metrics_task()), name="metrics"),
                 ]
                 await self._stop.wait()
-                log.info("stopping: intake")
+                log.info("service.stopping", stage="intake")
                 for task in tasks:
                     task.cancel()
         except BaseException as exc:  # noqa: BLE001 - a fault anywhere: stop the arms first
@@ -321,9 +323,9 @@ class Service:
             self._halt_all_now()
             if isinstance(exc, BaseExceptionGroup):
                 for sub in exc.exceptions:
-                    log.error("fault", error=repr(sub), exc_info=sub)
+                    log.error("service.fault", error=repr(sub), exc_info=sub)
             elif not isinstance(exc, asyncio.CancelledError | KeyboardInterrupt):
-                log.error("fault", error=repr(exc), exc_info=exc)
+                log.error("service.fault", error=repr(exc), exc_info=exc)
         finally:
             await self._shutdown(control)
             if self._install_signals:
@@ -332,7 +334,9 @@ class Service:
             if realtime:
                 reset_thread_priority()  # the thread outlives the daemon (tests, the demo)
         self.exit_code = 0 if fault is None and self._writer_fault is None else 1
-        log.info("daemon stopped", exit_code=self.exit_code, reason=self._stop_reason or "fault")
+        (log.info if self.exit_code == 0 else log.error)(
+            "service.stopped", exit_code=self.exit_code, reason=self._stop_reason or "fault"
+        )
         return self.exit_code
 
     # -- start and stop ----------------------------------------------------------------------
@@ -381,10 +385,10 @@ class Service:
             return
         error = None if future.cancelled() else future.exception()
         if error is None and self.writers[arm].stop_requested:
-            log.info("arm writer stopped on request", arm=arm)  # stop() called in-process
+            log.info("arm.writer_stopped", arm=arm)  # stop() called in-process
             return
         cause = f"{arm} arm writer ended: {error!r}" if error else f"{arm} arm writer ended"
-        log.error("arm writer failed", arm=arm, error=cause)
+        log.error("arm.writer_failed", arm=arm, error=cause)
         self._writer_fault = cause
         self._apply(self.engine.on_fault(cause, self._now()))  # the other arm: protective stop
         self.request_stop(cause)
@@ -403,7 +407,7 @@ class Service:
         def done(future: concurrent.futures.Future[None]) -> None:
             error = future.exception()
             if error is not None:
-                log.warning("gripper activation failed", arm=arm, error=str(error))
+                log.warning("gripper.activation_failed", arm=arm, error=str(error))
 
         return done
 
@@ -414,10 +418,10 @@ class Service:
                 writer.set_action("servo_stop")
 
     async def _shutdown(self, control: ControlServer | None) -> None:
-        log.info("stopping: arms")
+        log.info("service.stopping", stage="arms")
         self._halt_all_now()
         await asyncio.gather(*(w.stop() for w in self.writers.values()))
-        log.info("stopping: grippers")
+        log.info("service.stopping", stage="grippers")
         for arm, pool in self._grip_pools.items():
             gripper = self._grippers.get(arm)
             if gripper is not None:
@@ -428,10 +432,10 @@ class Service:
         if self.console is not None:
             await self.console.close()
         if self.recorder is not None:
-            log.info("stopping: recording")
+            log.info("service.stopping", stage="recording")
             stats = await asyncio.to_thread(self.recorder.close)
             log.info(
-                "recording closed",
+                "recording.closed",
                 path=str(stats.path),
                 written=stats.written,
                 dropped=stats.dropped,
@@ -443,7 +447,9 @@ class Service:
             self.request_stop(sig.name)
             return
         if sig == signal.SIGINT:
-            log.warning("second SIGINT: forcing exit (arms stopped, recording closed)")
+            log.warning(
+                "service.forced_exit", detail="second SIGINT: arms stopped, recording closed"
+            )
             self._halt_all_now()
             if self.recorder is not None:
                 # Skip every wait but this one: without its footer and index the session file
@@ -458,7 +464,7 @@ class Service:
         except asyncio.CancelledError:
             raise
         except BaseException as exc:
-            log.error("stage failed", error=repr(exc))
+            log.error("service.stage_failed", error=repr(exc))
             self._apply(self.engine.on_fault(repr(exc), self._now()))
             self._halt_all_now()
             raise
@@ -594,7 +600,7 @@ class Service:
             # Leaving RUN for HALT or a protective stop is what a supervisor must see.
             stopped = t.to_state in (SafetyState.HALT, SafetyState.PROTECTIVE_STOP)
             (log.warning if stopped else log.info)(
-                "safety transition",
+                "safety.transition",
                 arm=t.arm,
                 from_state=t.from_state.value,
                 to_state=t.to_state.value,
@@ -636,11 +642,14 @@ class Service:
 
     def _on_arm_link(self, arm: str, up: bool, reason: str) -> None:
         name: ArmName = "left" if arm == "left" else "right"
-        (log.info if up else log.warning)("arm link", arm=name, up=up, reason=reason)
+        # A link going down during the daemon's own stop is expected: info, not a warning.
+        quiet = up or self._stop.is_set()
+        (log.info if quiet else log.warning)("arm.link", arm=name, up=up, reason=reason)
         self._apply(self.engine.on_arm_link(name, up, self._now()))
 
     def _on_tracking_link(self, up: bool, reason: str) -> None:
-        log.info("tracking link", up=up, reason=reason)
+        quiet = up or self._stop.is_set()
+        (log.info if quiet else log.warning)("tracking.link", up=up, reason=reason)
         if up:
             self.engine.assigner.reset()  # a new connection may renumber hands
         self._apply(self.engine.on_tracking_link(up, self._now()))
@@ -676,7 +685,7 @@ class Service:
                 detected = gripper.object_detected() if command == "close" else None
             except TeleopError as exc:
                 ok = False
-                log.warning("gripper command failed", arm=arm, command=command, error=str(exc))
+                log.warning("gripper.command_failed", arm=arm, command=command, error=str(exc))
             return {
                 "command": command,
                 "gesture_ns": gesture_ns,
@@ -737,5 +746,5 @@ def _make_runner(settings: Settings) -> asyncio.Runner:
 
             return asyncio.Runner(loop_factory=uvloop.new_event_loop)
         except ImportError:
-            log.info("uvloop not installed: using the asyncio event loop")
+            log.info("service.uvloop_missing", detail="using the asyncio event loop")
     return asyncio.Runner()

@@ -86,7 +86,6 @@ from collections.abc import Callable, Iterator, Mapping, MutableMapping, Sequenc
 from dataclasses import dataclass, field, replace
 from typing import Any, Final
 
-import structlog
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, WebSocketException
 from websockets.frames import CloseCode
@@ -94,6 +93,7 @@ from websockets.uri import parse_uri
 
 from teleop.errors import FrameError
 from teleop.frames import ArmName, Frame, Hand, HandType, Vec3
+from teleop.logs import get_logger
 
 __all__ = [
     "DEFAULT_CLIENT_MESSAGES",
@@ -115,7 +115,7 @@ __all__ = [
     "parse_message",
 ]
 
-_log = structlog.get_logger("teleop.tracking")
+_log = get_logger("teleop.tracking")
 
 DEFAULT_URL: Final = "ws://127.0.0.1:6437/v6.json"
 MIN_VERSION: Final = 1

@@ -264,4 +264,4 @@ class ToolDigitalOutputGripper:
             try:
                 io.disconnect()
             except Exception as exc:  # noqa: BLE001 - the stop path must never raise
-                log.debug("ignored during disconnect: %r", exc)
+                log.debug("gripper.disconnect_error_ignored", extra={"error": repr(exc)})

@@ -267,10 +267,12 @@ class URDriver:
         self._servo_since_kick = False
         self._watchdog_armed = False
         log.info(
-            "arm %s connected to %s (%s)",
-            self.name,
-            self.host,
-            "control and receive" if self._control_linked else "receive only",
+            "arm.connected",
+            extra={
+                "arm": self.name,
+                "host": self.host,
+                "links": "control and receive" if self._control_linked else "receive only",
+            },
         )
 
     def _connect_receive(self, rtde_receive: Any) -> None:
@@ -608,7 +610,7 @@ class URDriver:
             time.sleep(0.002)
         self._reset_staleness()
         self._watchdog_armed = False  # armed again by the first servo after the recovery
-        log.info("arm %s recovered", self.name)
+        log.info("arm.controller_recovered", extra={"arm": self.name})
 
     # ------------------------------------------------------------------ telemetry
     def _reset_staleness(self) -> None:
@@ -652,10 +654,13 @@ class URDriver:
         if not self._starved_reported:
             self._starved_reported = True
             log.warning(
-                "arm %s: telemetry late because this host starves the receive thread, not a "
-                "lost link (%s)",
-                self.name,
-                evidence,
+                "arm.telemetry_starved",
+                extra={
+                    "arm": self.name,
+                    "detail": "telemetry late because this host starves the receive thread, "
+                    "not a lost link",
+                    "evidence": evidence,
+                },
             )
 
     def read_telemetry(self) -> Telemetry:
@@ -759,4 +764,4 @@ def _quietly(method: Any) -> None:
     try:
         method()
     except Exception as exc:  # noqa: BLE001 - the stop path must never raise
-        log.debug("ignored during disconnect: %r", exc)
+        log.debug("arm.disconnect_error_ignored", extra={"error": repr(exc)})

@@ -172,7 +172,8 @@ class ArmWriter:
             if self._action != "protective_stop" or self._stop_confirmed:
                 return
             self._log.warning(
-                "protective stop not confirmed by the controller in time: sending the fallback",
+                "arm.pstop_unconfirmed",
+                detail="not confirmed by the controller in time: sending the fallback",
                 after_ms=round((time.monotonic_ns() - asked_ns) / 1e6, 1),
             )
             threading.Thread(
@@ -185,15 +186,17 @@ class ArmWriter:
         """The driver's independent stop path; logs what it achieved (any thread)."""
         fallback = getattr(self.driver, "fallback_protective_stop", None)
         if fallback is None:
-            self._log.error("no fallback stop path for this arm backend")
+            self._log.error(
+                "arm.pstop_fallback_missing", detail="no fallback stop path for this backend"
+            )
             return
         try:
             how = fallback()
         except ArmError as exc:
-            self._log.error("fallback protective stop failed", error=str(exc))
+            self._log.error("arm.pstop_fallback_failed", error=str(exc))
             return
         self.stats.fallback_stops += 1
-        self._log.warning("fallback protective stop delivered", path=how)
+        self._log.warning("arm.pstop_fallback_delivered", path=how)
 
     def request_recover(self) -> None:
         """After an operator reset: have the writer thread unlock and restart the controller."""
@@ -233,11 +236,9 @@ class ArmWriter:
                     break
                 except TimeoutError:
                     waited_s += timeout_s
-                    self._log.warning(
-                        "still waiting for the arm writer to stop", waited_s=round(waited_s, 1)
-                    )
+                    self._log.warning("arm.writer_stop_slow", waited_s=round(waited_s, 1))
                 except Exception as exc:  # the thread's own failure is already logged
-                    self._log.debug("arm writer ended with error", error=str(exc))
+                    self._log.debug("arm.writer_ended_with_error", error=str(exc))
                     break
         self.deliver()  # the last set-points and telemetry, so the recording has them all
         self._executor.shutdown(wait=False)
@@ -339,14 +340,14 @@ class ArmWriter:
             try:
                 self._command(action, None, -1)
             except ArmError as exc:
-                self._log.warning("protective stop on shutdown failed", error=str(exc))
+                self._log.warning("arm.shutdown_pstop_failed", error=str(exc))
             return
         if not self._servoing or self._safety_stopped:
             return  # not moving under servo control: nothing to decelerate
         try:
             self.driver.servo_stop()
         except ArmError as exc:
-            self._log.warning("stop on shutdown failed", error=str(exc))
+            self._log.warning("arm.shutdown_stop_failed", error=str(exc))
 
     def _watch_loop(self) -> None:
         """Connected without a control link while a protective stop is latched: report
@@ -366,8 +367,10 @@ class ArmWriter:
             elif not fallback_sent:
                 fallback_sent = True
                 self._log.warning(
-                    "protective stop latched but the controller reports safety mode "
-                    f"{telemetry.safety_mode}: sending the fallback stop"
+                    "arm.pstop_not_reported",
+                    detail="protective stop latched but the controller does not report it: "
+                    "sending the fallback stop",
+                    safety_mode=telemetry.safety_mode,
                 )
                 self._fallback_stop()
             self._wake.wait(period_s)
@@ -380,7 +383,7 @@ class ArmWriter:
         except ArmConnectionError:
             raise
         except ArmError as exc:
-            self._log.error("recovery failed", error=str(exc))
+            self._log.error("arm.recovery_failed", error=str(exc))
             return False
         else:
             self._safety_stopped = False
@@ -389,7 +392,7 @@ class ArmWriter:
             self._limiter.unseed()
             with self._lock:
                 self._target = None  # nothing set during the stop may be acted on
-            self._log.info("controller recovered")
+            self._log.info("arm.recovered")
             return True
 
     def _servo_loop(self) -> None:
@@ -474,7 +477,7 @@ class ArmWriter:
             self._servoing = False
             self._limiter.unseed()
             self.stats.servo_failures += 1
-            self._log.warning("controller in a safety stop: commands paused", error=str(exc))
+            self._log.warning("arm.safety_stopped", detail="commands paused", error=str(exc))
             with self._lock:
                 self._target = None
             return None

@@ -133,7 +133,7 @@ def set_gain(service: Service, gain: float) -> dict[str, Any]:
         if mapping.engaged and pose is not None:
             mapping.engage(pose)
             reanchored.append(arm)
-    log.info("gain changed", gain_from=before, gain_to=gain, reanchored=reanchored)
+    log.info("console.gain_changed", gain_from=before, gain_to=gain, reanchored=reanchored)
     where = f"re-anchored {', '.join(reanchored)}" if reanchored else "applies when the arms run"
     return _reply(
         service, True, f"gain {before:g} -> {gain:g} ({where})", value=gain, **{"from": before}
@@ -161,7 +161,7 @@ async def _close_current(service: Service, note: dict[str, Any]) -> Path | None:
     recorder.record(OPERATOR_TOPIC, {"at_ns": time.monotonic_ns(), **note})
     service.recorder = None  # nothing more goes to it; the loop never waits for its thread
     stats = await asyncio.to_thread(recorder.close)
-    log.info("recording closed", path=str(stats.path), written=stats.written, dropped=stats.dropped)
+    log.info("recording.closed", path=str(stats.path), written=stats.written, dropped=stats.dropped)
     return path
 
 
@@ -178,7 +178,7 @@ async def start_session(service: Service) -> dict[str, Any]:
     except OSError as exc:
         service.recorder = None
         return _reply(service, False, f"cannot start a recording at {path}: {exc}")
-    log.info("recording started", path=str(path))
+    log.info("recording.started", path=str(path))
     message = f"recording {path}" + (f" (closed {previous.name})" if previous else "")
     return _reply(service, True, message, path=str(path))
 
@@ -234,12 +234,13 @@ async def start_console(service: Service) -> ConsoleServer | None:
         await server.start()
     except (OSError, TokenFileError) as exc:
         log.error(
-            "console unavailable: the daemon runs without it",
+            "console.unavailable",
+            detail="the daemon runs without it",
             host=settings.host,
             port=settings.port,
             error=str(exc),
         )
         return None
-    log.info("console listening", url=server.base_url, token_file=str(server.token_file))
+    log.info("console.listening", url=server.base_url, token_file=str(server.token_file))
     print(console_banner(server), file=sys.stderr, flush=True)
     return server

@@ -207,7 +207,7 @@ class _Page:
                     stats.frames_sent += 1
         except TimeoutError:
             stats.refuse("slow_page")
-            log.warning("console page too slow: closing it", timeout_s=SEND_TIMEOUT_S)
+            log.warning("console.page_too_slow", timeout_s=SEND_TIMEOUT_S)
             await ws.close(1013, "too slow to take the state")
 
 
@@ -393,7 +393,7 @@ class ConsoleServer:
 
     def _refuse(self, status: http.HTTPStatus, why: str, text: str) -> Response:
         self.stats.refuse(why)
-        log.warning("console request refused", why=why, status=status.value)
+        log.warning("console.request_refused", why=why, status=status.value)
         return self._respond(status, (text + "\n").encode("utf-8"))
 
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
@@ -462,7 +462,7 @@ class ConsoleServer:
         self._pages.add(page)
         self._has_pages.set()
         sender = asyncio.create_task(page.run_sender(self.stats), name="console-page")
-        log.info("console page connected", pages=len(self._pages))
+        log.info("console.page_connected", pages=len(self._pages))
         try:
             page.offer_reply(_dumps({**self._config(), "authorized": False}))
             async for message in ws:
@@ -487,7 +487,7 @@ class ConsoleServer:
             sender.cancel()
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await sender
-            log.info("console page disconnected", pages=len(self._pages))
+            log.info("console.page_disconnected", pages=len(self._pages))
 
     async def _on_message(self, page: _Page, message: str | bytes) -> dict[str, Any] | None:
         if isinstance(message, bytes):
@@ -533,7 +533,7 @@ class ConsoleServer:
             return {"type": "auth", "ok": True, "message": "controls enabled"}
         failures.append(now)
         self.stats.auth_failures += 1
-        log.warning("console: wrong or missing token", failures_last_min=len(failures))
+        log.warning("console.bad_token", failures_last_min=len(failures))
         return {
             "type": "auth",
             "ok": False,
@@ -584,7 +584,7 @@ class ConsoleServer:
         except TimeoutError:
             return reply(False, f"the daemon did not answer {cmd!r} in {COMMAND_TIMEOUT_S:g} s")
         except Exception as exc:  # the page sees the error; the console keeps serving
-            log.exception("console command failed", cmd=cmd)
+            log.exception("console.command_failed", cmd=cmd)
             return reply(False, f"internal error handling {cmd!r}: {type(exc).__name__}: {exc}")
         return reply(bool(result.get("ok")), str(result.get("message", "")), result.get("state"))
 
@@ -640,7 +640,7 @@ class ConsoleServer:
                 now = loop.time()
                 if now - last_error > 1.0:
                     last_error = now
-                    log.error("console snapshot failed", error=repr(exc))
+                    log.error("console.snapshot_failed", error=repr(exc))
                 continue
             self.stats.frames_built += 1
             for page in self._pages:

@@ -1186,6 +1186,9 @@ def _num(v: float | int | None) -> str:
 
 Row = tuple[str, str, str, str]
 
+# Below this many samples a figure is printed without a confidence interval.
+MIN_N_FOR_INTERVAL = 10
+
 
 def _stat_rows(label: str, unit: str, left: Stats, right: Stats) -> list[Row]:
     def ms(s: Stats) -> str:
@@ -1197,7 +1200,11 @@ def _stat_rows(label: str, unit: str, left: Stats, right: Stats) -> list[Row]:
         return "-" if s.n == 0 else f"{_num(s.p50)} / {_num(s.p95)} / {_num(s.p99)}"
 
     def ci(s: Stats) -> str:
-        return "-" if s.ci95_low is None else f"[{_num(s.ci95_low)}, {_num(s.ci95_high)}]"
+        if s.n == 0 or s.ci95_low is None:
+            return "-"
+        if s.n < MIN_N_FOR_INTERVAL:  # an interval from a handful of samples misleads
+            return f"none: n={s.n} < {MIN_N_FOR_INTERVAL}"
+        return f"[{_num(s.ci95_low)}, {_num(s.ci95_high)}]"
 
     def rng(s: Stats) -> str:
         return f"n={s.n}" if s.n == 0 else f"{_num(s.min)} .. {_num(s.max)}  n={s.n}"

@@ -227,12 +227,14 @@ def _shutdown_breakdown(
         except ValueError:
             continue
         event = str(entry.get("event", ""))
+        if event == "service.stopping":
+            event = f"{event} ({entry.get('stage')})"
         if event in (
-            "stop requested",
-            "stopping: arms",
-            "stopping: grippers",
-            "stopping: recording",
-            "daemon stopped",
+            "service.stop_requested",
+            "service.stopping (arms)",
+            "service.stopping (grippers)",
+            "service.stopping (recording)",
+            "service.stopped",
         ):
             out[f"daemon: {event}"] = (_log_time(entry["timestamp"]) - sig_unix) * 1e3
     for arm in ARM_NAMES:

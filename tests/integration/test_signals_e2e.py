@@ -71,7 +71,7 @@ def test_second_sigint_exits_130_with_a_finalised_recording(tmp_path: Path) -> N
             proc.send_signal(signal.SIGINT)
             # The second one once the first is being handled (two pending SIGINTs merge).
             wait_for(
-                lambda: b"stop requested" in (tmp_path / "daemon.log").read_bytes(),
+                lambda: b"service.stop_requested" in (tmp_path / "daemon.log").read_bytes(),
                 5.0,
                 "the graceful stop",
             )

@@ -123,8 +123,6 @@ def test_a_starved_receive_thread_is_not_a_lost_link(
     assert readings > 10
     # The scenario really starved it (else this test proves nothing): the timestamp stalled
     # past the staleness limit and the driver said why it did not call it a lost link.
-    warned = [
-        r.getMessage() for r in caplog.records if "starves the receive thread" in r.getMessage()
-    ]
+    warned = [r.getMessage() for r in caplog.records if r.getMessage() == "arm.telemetry_starved"]
     assert warned, "the receive thread was never starved past 0.1 s"
     assert _poll(arm, 0.3)[1] is None  # and telemetry flows again
