@@ -216,13 +216,15 @@ def cmd_check_config(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     settings = _load(args.config)
-    from teleop.logs import configure_logging
+    from teleop.logs import capture_native_output, configure_logging
     from teleop.service import run_service
 
     configure_logging(settings.logging.level, settings.logging.format)
     # Once the console listens, the daemon prints its URL with this start's token to stderr
-    # (teleop.console.actions.start_console); the log has the address only.
-    return run_service(settings, start_halted=args.start_halted)
+    # (teleop.console.actions.start_console); the log has the address only. ur_rtde's own
+    # prints (fd 1 and 2) become `ur_rtde.output` log lines.
+    with capture_native_output():
+        return run_service(settings, start_halted=args.start_halted)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
