@@ -31,16 +31,20 @@ import numpy as np
 
 from teleop import kinematics as kin
 from teleop.sim.ur.rtde import Value
+from teleop.sim.ur.script import Effect, Waypoint
 
 log = logging.getLogger("teleop.sim.ur")
 
 RUNTIME_STOPPED = 1
 RUNTIME_PLAYING = 2
 RUNTIME_PAUSED = 4
+ROBOT_MODE_POWER_OFF = 3
+ROBOT_MODE_IDLE = 5
 ROBOT_MODE_RUNNING = 7
 SAFETY_NORMAL = 1
 SAFETY_PROTECTIVE_STOP = 3
 JOINT_RUNNING_MODE = 253
+JOINT_POWER_OFF_MODE = 239
 
 COMMAND_NAMES: dict[int, str] = {
     0: "clear",
@@ -59,7 +63,69 @@ COMMAND_NAMES: dict[int, str] = {
     34: "stopJ",
     35: "setWatchdog",
     255: "stopScript",
+    6: "forceMode",
+    7: "forceModeStop",
+    8: "zeroFtSensor",
+    12: "servoC",
+    17: "setPayload",
+    18: "teachMode",
+    19: "endTeachMode",
+    20: "forceModeSetDamping",
+    21: "forceModeSetGainScaling",
+    25: "toolContact",
+    26: "getStepTime",
+    27: "getActualJointPositionsHistory",
+    28: "getTargetWaypoint",
+    29: "setTcp",
+    30: "getInverseKinematics",
+    36: "isPoseWithinSafetyLimits",
+    37: "isJointsWithinSafetyLimits",
+    38: "getJointTorques",
+    39: "poseTrans",
+    40: "getTCPOffset",
+    41: "jogStart",
+    42: "jogStop",
+    43: "getForwardKinematics",
+    44: "getForwardKinematics(q)",
+    45: "movePath",
+    46: "getInverseKinematics(x)",
+    47: "isSteady",
+    51: "moveUntilContact",
+    52: "freedriveMode",
+    53: "endFreedriveMode",
+    54: "getFreedriveStatus",
+    56: "ftRtdeInputEnable",
+    57: "enableExternalFtSensor",
+    58: "getActualToolFlangePose",
+    59: "setGravity",
+    60: "getInverseKinematicsHasSolution",
+    61: "getInverseKinematicsHasSolution(q)",
+    62: "startContactDetection",
+    63: "stopContactDetection",
+    64: "readContactDetection",
+    65: "setTargetPayload",
+    66: "directTorque",
+    67: "getMassMatrix",
+    68: "getCoriolisAndCentrifugalTorques",
+    69: "getTargetJointAccelerations",
+    70: "getJacobian",
+    71: "getJacobianTimeDerivative",
 }
+# Commands the simulator cannot model (forces, contact, dynamics, hand guiding). The control
+# script would run them; here they end the program with a runtime error, which is how a
+# controller reports a script it cannot execute: ur_rtde then returns False (or raises, for
+# the getters), never a success with nothing happening. A real-time one (forceMode,
+# toolContact, getJointTorques, direct torque and the dynamics getters) returns True once,
+# as ur_rtde does not wait for those, and every later call fails.
+UNMODELLED_COMMANDS = frozenset(
+    {6, 12, 18, 25, 38, 51, 52, 56, 57, 62, 63, 64, 66, 67, 68, 69, 70, 71}
+)
+# Commands that only set a parameter of something not modelled (force-mode damping and gain,
+# gravity direction, zeroing an F/T sensor that reads zero): done, with no effect.
+PARAMETER_COMMANDS = frozenset({8, 20, 21, 59})
+ROBOT_MODE_NAMES = {ROBOT_MODE_POWER_OFF: "POWER_OFF", ROBOT_MODE_IDLE: "IDLE", 7: "RUNNING"}
+# Jog features (ur_rtde's RTDEControlInterface.Feature): base, tool, custom frame.
+JOG_FEATURE_BASE, JOG_FEATURE_TOOL, JOG_FEATURE_CUSTOM = 0, 1, 2
 REALTIME_COMMANDS = frozenset({24, 11, 9, 10, 6, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71})
 # A servo set-point whose joints differ from the previous one by more than this is refused
 # with a protective stop, as a real controller refuses a jump.
@@ -165,6 +231,9 @@ class ControllerState:
     tool_do: int = 0
     speed_slider: float = 1.0
     analog_out: tuple[float, float] = (0.0, 0.0)
+    robot_mode: int = ROBOT_MODE_RUNNING  # POWER_OFF 3, IDLE 5 (powered, brakes on), RUNNING 7
+    payload_kg: float = 0.0
+    payload_cog: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 class Controller:
@@ -214,6 +283,16 @@ class Controller:
         self._at_rest = False  # idle, and the last cycle changed nothing
         self._servo_ik_solution: kin.Joints | None = None
         self._flange_pose_cache: tuple[float, ...] | None = None
+        # The TCP set by setTcp (flange -> TCP); None while it is the flange itself, so the
+        # daemon's path (it never sets one) does no extra work.
+        self.active_tcp: tuple[float, ...] = (0.0,) * 6
+        self._tcp_matrix: np.ndarray | None = None
+        self._tcp_inverse: np.ndarray | None = None
+        self._tool_pose_cache: tuple[float, ...] | None = None
+        # The rest of a movePath after the current move, and whether the path blocks.
+        self._path: list[_Move] = []
+        self._path_progress = 0
+        self._path_waypoints: tuple[Waypoint, ...] = ()
 
     # ------------------------------------------------------------------ registers
     def _in_int(self, index: int) -> int:
@@ -227,6 +306,11 @@ class Controller:
 
     def _out_int(self, index: int, value: int) -> None:
         self.int_out[index + self.state.reg_offset_int] = value
+
+    def _out_vector(self, values: list[float] | tuple[float, ...] | np.ndarray) -> None:
+        offset = self.state.reg_offset_float
+        for i, value in enumerate(values):
+            self.double_out[i + offset] = float(value)
 
     def apply_inputs(self, values: dict[str, Value], received_ns: int, effective_ns: int) -> None:
         """Take one RTDE input package into the registers (called when it takes effect).
@@ -276,8 +360,17 @@ class Controller:
             st.analog_out = (a0, a1)
 
     # ------------------------------------------------------------------ program
-    def start_program(self, name: str, reg_offset_int: int, reg_offset_float: int) -> None:
-        """A program arrived on the script port: (re)start it as the ur_rtde control script."""
+    def start_program(
+        self,
+        name: str,
+        reg_offset_int: int,
+        reg_offset_float: int,
+        path: tuple[Waypoint, ...] = (),
+    ) -> None:
+        """A program arrived on the script port: (re)start it as the ur_rtde control script.
+
+        ``path`` is what ur_rtde injected into its ``exec_move_path()`` (run by command 45).
+        """
         st = self.state
         if st.runtime_state != RUNTIME_STOPPED:
             self.stop_program("replaced by a new program")
@@ -285,6 +378,13 @@ class Controller:
             log.warning("program %s refused: safety mode %d", name, st.safety_mode)
             self._events("program_refused", {"reason": "safety stop", "program": name})
             return
+        if st.robot_mode != ROBOT_MODE_RUNNING:
+            # A controller does not start a program on an arm that is off or braked.
+            mode = ROBOT_MODE_NAMES.get(st.robot_mode, str(st.robot_mode))
+            log.warning("program %s refused: robot mode %s", name, mode)
+            self._events("program_refused", {"reason": f"robot mode {mode}", "program": name})
+            return
+        self._path_waypoints = path
         st.program_name = name
         st.reg_offset_int = reg_offset_int
         st.reg_offset_float = reg_offset_float
@@ -298,6 +398,60 @@ class Controller:
         self._out_int(0, 1)
         self._events("program_started", {"program": name, "reg_offset_int": reg_offset_int})
         log.info("program %s started (register offset %d)", name, reg_offset_int)
+
+    def run_custom_program(self, name: str, effects: tuple[Effect, ...]) -> None:
+        """A custom program made only of statements the simulator runs: run it at once."""
+        st = self.state
+        if st.safety_mode != SAFETY_NORMAL or st.robot_mode != ROBOT_MODE_RUNNING:
+            self._events("program_refused", {"reason": "not ready", "program": name})
+            log.warning("program %s refused: the robot is not ready", name)
+            return
+        for effect in effects:
+            if effect.kind == "int_register":
+                self.int_out[effect.index] = int(effect.value)
+            elif effect.kind == "float_register":
+                self.double_out[effect.index] = effect.value
+            else:
+                attr = {"standard": "std_do", "configurable": "conf_do", "tool": "tool_do"}
+                name_attr = attr[effect.target]
+                old = int(getattr(st, name_attr))
+                bit = 1 << effect.index
+                setattr(st, name_attr, (old | bit) if effect.value else (old & ~bit))
+        self._events("custom_program", {"program": name, "statements": len(effects)})
+
+    def script_error(self, name: str, statement: str) -> None:
+        """A program the simulator cannot run: as a controller with a script error, it does
+        not run (nothing written, nothing moves); the error is logged and recorded."""
+        log.error("program %s not run: %r is not simulated (script error)", name, statement[:120])
+        self._events("script_error", {"program": name, "statement": statement[:200]})
+
+    def power_off(self) -> None:
+        """Dashboard ``power off``: the program stops, the brakes engage at once."""
+        st = self.state
+        self.stop_program("power off")
+        st.robot_mode = ROBOT_MODE_POWER_OFF
+        self._abort_move()
+        st.qd = np.zeros(6)
+        st.mode = "idle"
+        st.target_q = st.q.copy()
+        self._at_rest = False
+        self._events("power", {"robot_mode": "POWER_OFF"})
+
+    def power_on(self) -> None:
+        """Dashboard ``power on``: powered, brakes still engaged (IDLE)."""
+        if self.state.robot_mode == ROBOT_MODE_POWER_OFF:
+            self.state.robot_mode = ROBOT_MODE_IDLE
+            self._events("power", {"robot_mode": "IDLE"})
+
+    def brake_release(self) -> bool:
+        """Dashboard ``brake release``: IDLE -> RUNNING (powers on first if needed)."""
+        st = self.state
+        if st.robot_mode == ROBOT_MODE_POWER_OFF:
+            self.power_on()
+        if st.robot_mode == ROBOT_MODE_IDLE:
+            st.robot_mode = ROBOT_MODE_RUNNING
+            self._events("power", {"robot_mode": "RUNNING"})
+        return st.robot_mode == ROBOT_MODE_RUNNING
 
     def stop_program(self, reason: str, decel: float = PROGRAM_STOP_DECEL) -> None:
         """End the running program and bring the arm to rest."""
@@ -325,15 +479,17 @@ class Controller:
     def play_program(self) -> bool:
         """Dashboard ``play``: resume a paused program or restart the last one."""
         st = self.state
-        if st.safety_mode != SAFETY_NORMAL:
+        if st.safety_mode != SAFETY_NORMAL or st.robot_mode != ROBOT_MODE_RUNNING:
             return False
         if st.runtime_state == RUNTIME_PAUSED:
             st.runtime_state = RUNTIME_PLAYING
             self._events("program_resumed", {})
             return True
         if st.runtime_state == RUNTIME_STOPPED and st.program_name:
-            self.start_program(st.program_name, st.reg_offset_int, st.reg_offset_float)
-            return True
+            self.start_program(
+                st.program_name, st.reg_offset_int, st.reg_offset_float, self._path_waypoints
+            )
+            return st.runtime_state == RUNTIME_PLAYING
         return st.runtime_state == RUNTIME_PLAYING
 
     # ------------------------------------------------------------------ safety
@@ -422,6 +578,8 @@ class Controller:
         if cmd in (24, 11):
             if cmd == 24:
                 pose = self._in_vector(0)
+                if self._tcp_inverse is not None:  # the set-point is the TCP, not the flange
+                    pose = np.array(kin.matrix_to_pose(self._to_flange(kin.pose_to_matrix(pose))))
                 seed = st.target_q if st.mode == "servo" else st.q
                 key = (pose.tolist(), seed.tolist())
                 if key == self._servo_ik_key:  # the same set-point again: the same joints
@@ -462,9 +620,23 @@ class Controller:
                 self._speed_tool = self._in_vector(0)
             self._abort_move()
             st.mode = "speed"
-        elif cmd not in self._unsupported_logged:
+        elif cmd == 26:  # getStepTime
+            self.double_out[st.reg_offset_float] = self.dt
+        elif cmd == 27 and self._in_int(1) == 0:  # joint positions history, 0 steps back
+            self._out_vector(st.q)
+        elif cmd == 58:  # getActualToolFlangePose
+            self._out_vector(self._flange_pose())
+        else:  # forceMode, toolContact, torques, dynamics, a history: not modelled
+            self._runtime_error(cmd)
+
+    def _runtime_error(self, cmd: int) -> None:
+        """A command the simulator cannot execute: the program stops with a runtime error."""
+        name = COMMAND_NAMES.get(cmd, f"command {cmd}")
+        if cmd not in self._unsupported_logged:
             self._unsupported_logged.add(cmd)
-            log.warning("real-time command %d is not simulated; acknowledged only", cmd)
+            log.error("%s (%d) is not simulated: the program stops (runtime error)", name, cmd)
+        self._events("runtime_error", {"cmd": name, "id": cmd})
+        self.stop_program(f"{name} is not simulated (runtime error)")
 
     def _run_command(self, cmd: int) -> bool:
         """Run a non-real-time command; True when it blocks until its motion ends."""
@@ -502,13 +674,163 @@ class Controller:
             self._events("watchdog_set", {"min_frequency": st.watchdog_hz})
             return False
         if cmd == 255:
-            self._out_int(0, 2)
+            # As the control script: no "done" for stopScript (ur_rtde waits for the program
+            # to stop; a custom script that follows reports its own completion).
             self.stop_program("stopScript")
             return False
-        if cmd not in self._unsupported_logged:
-            self._unsupported_logged.add(cmd)
-            log.warning("command %d is not simulated; reported done", cmd)
+        if cmd == 45:
+            return self._start_path(self._in_int(1) == 1)
+        if cmd in (7, 42):  # forceModeStop (stopl(10)), jogStop (stopl(1.2))
+            self._abort_move()
+            self._begin_stop((10.0 if cmd == 7 else 1.2) / TOOL_LEVER_M)
+            return st.mode == "stopping"
+        if cmd == 41:
+            self._start_jog()
+            return False
+        if cmd in PARAMETER_COMMANDS or cmd in (19, 53):  # parameters; end teach/freedrive
+            return False
+        if cmd in (17, 65):  # setPayload / setTargetPayload
+            st.payload_kg = self._in_double(0)
+            st.payload_cog = (self._in_double(1), self._in_double(2), self._in_double(3))
+            return False
+        if cmd in UNMODELLED_COMMANDS or not self._getter(cmd):
+            self._runtime_error(cmd)
         return False
+
+    def _getter(self, cmd: int) -> bool:
+        """The kinematic getters and setTcp; False for a command that is none of them."""
+        st = self.state
+        if cmd == 29:  # setTcp
+            self.set_tcp(tuple(self._in_vector(0).tolist()))
+        elif cmd == 40:  # getTCPOffset
+            self._out_vector(self.active_tcp)
+        elif cmd == 43:  # getForwardKinematics(): the current TCP
+            self._out_vector(self._tool_pose())
+        elif cmd == 44:  # getForwardKinematics(q, tcp_offset): registers 0-5 and 6-11
+            flange = kin.forward_matrix(self._in_vector(0))
+            tcp = kin.pose_to_matrix(self._in_vector(6))
+            self._out_vector(kin.matrix_to_pose(flange @ tcp))
+        elif cmd in (30, 46, 60, 61):  # inverse kinematics (and whether it has a solution)
+            target = self._to_flange(kin.pose_to_matrix(self._in_vector(0)))
+            qnear = self._in_vector(6) if cmd in (30, 61) else st.q
+            solution = kin.inverse_closest(kin.matrix_to_pose(target), qnear)
+            if cmd in (60, 61):
+                self._out_int(1, 0 if solution is None else 1)
+            elif solution is None:  # URScript's get_inverse_kin raises: a runtime error
+                self._warn_ik(self._in_vector(0))
+                self.stop_program("get_inverse_kin: no solution")
+            else:
+                self._out_vector(solution)
+        elif cmd == 36:  # isPoseWithinSafetyLimits: reachable within the joint limits
+            target = self._to_flange(kin.pose_to_matrix(self._in_vector(0)))
+            self._out_int(1, 1 if kin.inverse_all(kin.matrix_to_pose(target)) else 0)
+        elif cmd == 37:  # isJointsWithinSafetyLimits
+            self._out_int(1, 1 if kin.within_joint_limits(self._in_vector(0)) else 0)
+        elif cmd == 39:  # poseTrans
+            a = kin.pose_to_matrix(self._in_vector(0))
+            b = kin.pose_to_matrix(self._in_vector(6))
+            self._out_vector(kin.matrix_to_pose(a @ b))
+        elif cmd == 28:  # getTargetWaypoint: where the current motion is going
+            if self._move is not None:
+                goal = self._path[-1] if self._path else self._move
+                self._out_vector(self._tool_pose_of(goal.q1))
+            else:
+                self._out_vector(self._tool_pose_of(st.target_q))
+        elif cmd == 47:  # isSteady
+            steady = st.mode == "idle" and not st.qd.any()
+            self._out_int(1, 1 if steady else 0)
+        elif cmd == 54:  # getFreedriveStatus: never in freedrive
+            self._out_int(1, 0)
+        else:
+            return False
+        return True
+
+    # ------------------------------------------------------------------ TCP
+    def set_tcp(self, pose: tuple[float, ...]) -> None:
+        """setTcp: the tool centre point relative to the flange (reported poses, pose targets
+        and the kinematic getters use it from now on)."""
+        self.active_tcp = tuple(float(v) for v in pose)
+        if any(self.active_tcp):
+            self._tcp_matrix = kin.pose_to_matrix(self.active_tcp)
+            self._tcp_inverse = np.linalg.inv(self._tcp_matrix)
+        else:
+            self._tcp_matrix = self._tcp_inverse = None
+        self._tcp_cache = self._tool_pose_cache = None
+        self._events("tcp_set", {"tcp": list(self.active_tcp)})
+
+    def _to_flange(self, tool: np.ndarray) -> np.ndarray:
+        """The flange frame (4x4) that puts the active TCP at ``tool`` (4x4)."""
+        return tool if self._tcp_inverse is None else tool @ self._tcp_inverse
+
+    def _tool_matrix_of(self, q: np.ndarray) -> np.ndarray:
+        flange = kin.forward_matrix(q)
+        return flange if self._tcp_matrix is None else flange @ self._tcp_matrix
+
+    def _tool_pose_of(self, q: np.ndarray) -> tuple[float, ...]:
+        return kin.matrix_to_pose(self._tool_matrix_of(q))
+
+    # ------------------------------------------------------------------ jog and paths
+    def _start_jog(self) -> None:
+        """jogStart: speedL in the base, tool or a custom frame, until jogStop."""
+        st = self.state
+        speeds = self._in_vector(0)
+        feature = int(round(self._in_double(6)))
+        accel = self._in_double(7)
+        if feature == JOG_FEATURE_TOOL:
+            rotation = self._tool_matrix_of(st.q)[:3, :3]
+        elif feature == JOG_FEATURE_CUSTOM:
+            rotation = kin.pose_to_matrix(self._in_vector(8))[:3, :3]
+        else:
+            rotation = np.eye(3)
+        twist = np.concatenate([rotation @ speeds[:3], rotation @ speeds[3:]])
+        self._abort_move()
+        self._speed_accel = accel if accel > 0 else 0.5
+        self._speed_tool = twist
+        st.mode = "speed"
+
+    def _start_path(self, asynchronous: bool) -> bool:
+        """movePath (and the path forms of moveL/moveJ): the injected waypoints in order.
+
+        Each waypoint is a move of its own that ends at rest on the waypoint: a blend radius
+        is accepted and not rounded off (the path passes through every waypoint).
+        """
+        if self._async_running:
+            self._async_running = False
+            self._write_async(-1)
+        self._abort_move()
+        moves: list[_Move] = []
+        q = self.state.q.copy()
+        kinds = {("movej", False): 1, ("movej", True): 2, ("movel", True): 3}
+        for waypoint in self._path_waypoints:
+            cmd = kinds.get((waypoint.kind, waypoint.is_pose), 3 if waypoint.is_pose else 4)
+            vec = np.array(waypoint.values, dtype=float)
+            move = self._plan_move(cmd, vec, waypoint.speed, waypoint.accel, q)
+            if move is None:
+                return False
+            move.blocking = False
+            moves.append(move)
+            q = move.q1
+        if not moves:
+            return False
+        moves[-1].blocking = not asynchronous
+        first = moves.pop(0)
+        first.start_time = self._now
+        self._move = first
+        self._path = moves
+        self._path_progress = 0
+        self.state.mode = "move"
+        if asynchronous:
+            self._async_running = True
+            self._write_async(0)
+        return not asynchronous
+
+    def _advance_path(self) -> None:
+        move = self._path.pop(0)
+        move.start_time = self._now
+        self._move = move
+        self._path_progress += 1
+        if self._async_running:
+            self._write_async(self._path_progress)
 
     def _warn_ik(self, pose: np.ndarray) -> None:
         if self._now - self._last_ik_warning > 1.0:
@@ -520,20 +842,36 @@ class Controller:
         self, cmd: int, vec: np.ndarray, speed: float, accel: float, asynchronous: bool
     ) -> bool:
         st = self.state
-        q0 = st.q.copy()
+        move = self._plan_move(cmd, vec, speed, accel, st.q.copy())
+        if move is None:
+            return False
+        move.blocking = not asynchronous
+        self._move = move
+        st.mode = "move"
+        if asynchronous:
+            self._async_running = True
+            self._write_async(0)
+        return not asynchronous
+
+    def _plan_move(
+        self, cmd: int, vec: np.ndarray, speed: float, accel: float, q0: np.ndarray
+    ) -> _Move | None:
+        """A joint (1, 2) or linear (3, 4) move from ``q0``; None (program stopped) when the
+        target or the path cannot be reached."""
         if cmd in (1, 2):  # joint move
             if cmd == 2:
-                solution = kin.inverse(vec, q0)
+                flange = kin.matrix_to_pose(self._to_flange(kin.pose_to_matrix(vec)))
+                solution = kin.inverse(flange, q0)
                 if solution is None:
                     self._warn_ik(vec)
                     self.stop_program("moveJ_IK: inverse kinematics failed")
-                    return False
+                    return None
                 q1 = np.array(solution)
             else:
                 q1 = vec
             if not kin.within_joint_limits(q1):
                 self.stop_program("moveJ: target outside the joint limits")
-                return False
+                return None
             delta = np.abs(q1 - q0)
             lead = float(np.max(delta))
             limits = np.array(kin.JOINT_SPEED_LIMITS)
@@ -542,36 +880,29 @@ class Controller:
                 if delta[i] > 1e-12:
                     speed = min(speed, float(limits[i]) * lead / float(delta[i]))
             duration = _trapezoid_duration(lead, speed, max(accel, 1e-3))
-            move = _Move("joint", self._now, duration, q0, q1, blocking=not asynchronous)
-        else:  # linear move
-            p1 = kin.forward_matrix(vec) if cmd == 4 else kin.pose_to_matrix(vec)
-            p0 = kin.forward_matrix(q0)
+            move = _Move("joint", self._now, duration, q0, q1)
+        else:  # linear move (of the TCP)
+            p1 = self._tool_matrix_of(vec) if cmd == 4 else kin.pose_to_matrix(vec)
+            p0 = self._tool_matrix_of(q0)
             dp = p1[:3, 3] - p0[:3, 3]
             rot = kin.matrix_to_rotvec(p1[:3, :3] @ p0[:3, :3].T)
             duration = max(
                 _trapezoid_duration(float(np.linalg.norm(dp)), max(speed, 1e-3), accel),
                 _trapezoid_duration(float(np.linalg.norm(rot)), ROTATION_SPEED, ROTATION_ACCEL),
             )
-            move = _Move(
-                "linear", self._now, duration, q0, q0.copy(), p0, rot, dp, not asynchronous
-            )
+            move = _Move("linear", self._now, duration, q0, q0.copy(), p0, rot, dp)
             # Validate the path before moving (a real controller refuses an impossible movel).
             seed = q0
             for k in range(1, 21):
                 pose_k = self._linear_pose(move, k / 20.0)
-                solution = kin.inverse(kin.matrix_to_pose(pose_k), seed)
+                solution = kin.inverse(kin.matrix_to_pose(self._to_flange(pose_k)), seed)
                 if solution is None:
                     self._warn_ik(np.array(kin.matrix_to_pose(pose_k)))
                     self.stop_program("moveL: inverse kinematics failed along the path")
-                    return False
+                    return None
                 seed = np.array(solution)
             move.q1 = seed
-        self._move = move
-        st.mode = "move"
-        if asynchronous:
-            self._async_running = True
-            self._write_async(0)
-        return not asynchronous
+        return move
 
     @staticmethod
     def _linear_pose(move: _Move, s: float) -> np.ndarray:
@@ -582,6 +913,7 @@ class Controller:
         return pose
 
     def _abort_move(self) -> None:
+        self._path = []
         if self._move is not None:
             self._move = None
             if self._async_running:
@@ -629,14 +961,17 @@ class Controller:
             if move.kind == "joint":
                 st.q = move.q0 + (move.q1 - move.q0) * s
             else:
-                pose = kin.matrix_to_pose(self._linear_pose(move, s))
+                pose = kin.matrix_to_pose(self._to_flange(self._linear_pose(move, s)))
                 solution = kin.inverse(pose, st.q)
                 if solution is None:
                     self._warn_ik(np.array(pose))
                     self.stop_program("moveL: inverse kinematics failed")
                 else:
                     st.q = np.array(solution)
-            if elapsed >= move.duration:
+            if elapsed >= move.duration and self._path and st.mode == "move":
+                st.q = move.q1.copy() if move.kind == "joint" else st.q
+                self._advance_path()
+            elif elapsed >= move.duration:
                 st.q = move.q1.copy() if move.kind == "joint" else st.q
                 self._move = None
                 st.mode = "idle"
@@ -667,15 +1002,15 @@ class Controller:
         else:
             self._flange, self._fk_jac = kin.forward_and_jacobian(st.q)
             self._fk_q = st.q.copy()
-            self._tcp_cache = self._flange_pose_cache = None
+            self._tcp_cache = self._flange_pose_cache = self._tool_pose_cache = None
             self._at_rest = False
         self._tcp_speed = self._fk_jac @ st.qd
 
     # ------------------------------------------------------------------ outputs
     def tcp_pose(self) -> tuple[float, ...]:
-        """The reported actual TCP pose (flange plus the configured offset)."""
+        """The reported actual TCP pose (the set TCP, plus the configured reporting offset)."""
         if self._tcp_cache is None:
-            pose = list(self._flange_pose())
+            pose = list(self._tool_pose())
             for i in range(3):
                 pose[i] += float(self.tcp_offset[i])
             self._tcp_cache = tuple(pose)
@@ -686,6 +1021,14 @@ class Controller:
             self._flange_pose_cache = tuple(kin.matrix_to_pose(self._flange))
         return self._flange_pose_cache
 
+    def _tool_pose(self) -> tuple[float, ...]:
+        """The model's TCP pose: the flange while no TCP is set."""
+        if self._tcp_matrix is None:
+            return self._flange_pose()
+        if self._tool_pose_cache is None:
+            self._tool_pose_cache = tuple(kin.matrix_to_pose(self._flange @ self._tcp_matrix))
+        return self._tool_pose_cache
+
     def outputs(self, now: float, execution_ms: float) -> dict[str, Value]:
         """Every named RTDE output this simulator reports (registers looked up separately)."""
         st = self.state
@@ -693,11 +1036,12 @@ class Controller:
         qd = tuple(st.qd.tolist())
         qdd = tuple(st.qdd.tolist())
         target_q = tuple((st.target_q if st.mode == "servo" else st.q).tolist())
-        flange = self._flange_pose()
+        flange = self._tool_pose()
         tcp = self.tcp_pose()
         tcp_speed = tuple(self._tcp_speed.tolist())
         zeros6 = (0.0,) * 6
         running = st.runtime_state == RUNTIME_PLAYING
+        powered = st.robot_mode != ROBOT_MODE_POWER_OFF
         protective = st.safety_mode == SAFETY_PROTECTIVE_STOP
         safety_bits = (1 << 2) | (1 << 10) if protective else 1
         currents = tuple(0.3 + 0.05 * abs(v) for v in qd)
@@ -720,8 +1064,8 @@ class Controller:
             "actual_digital_input_bits": 0,
             "joint_temperatures": (31.0, 31.5, 32.0, 33.0, 33.5, 34.0),
             "actual_execution_time": execution_ms,
-            "robot_mode": ROBOT_MODE_RUNNING,
-            "joint_mode": (JOINT_RUNNING_MODE,) * 6,
+            "robot_mode": st.robot_mode,
+            "joint_mode": (JOINT_RUNNING_MODE if powered else JOINT_POWER_OFF_MODE,) * 6,
             "safety_mode": st.safety_mode,
             "safety_status": st.safety_mode,
             "actual_tool_accelerometer": (0.0, 0.0, -9.81),
@@ -741,14 +1085,14 @@ class Controller:
             "standard_analog_input1": 0.0,
             "standard_analog_output0": st.analog_out[0],
             "standard_analog_output1": st.analog_out[1],
-            "robot_status_bits": 1 | (2 if running else 0),
+            "robot_status_bits": (1 if powered else 0) | (2 if running else 0),
             "safety_status_bits": safety_bits,
             "ft_raw_wrench": zeros6,
-            "payload": 0.0,
-            "payload_cog": (0.0, 0.0, 0.0),
+            "payload": st.payload_kg,
+            "payload_cog": st.payload_cog,
             "payload_inertia": zeros6,
             "actual_current_as_torque": zeros6,
-            "tcp_offset": zeros6,
+            "tcp_offset": self.active_tcp,
             "io_current": 0.0,
             "tool_mode": 0,
             "tool_output_voltage": 24,

@@ -19,6 +19,7 @@ import json
 from dataclasses import dataclass, field
 
 from teleop.sim.ur.controller import (
+    ROBOT_MODE_NAMES,
     RUNTIME_PAUSED,
     RUNTIME_PLAYING,
     SAFETY_PROTECTIVE_STOP,
@@ -51,7 +52,7 @@ class DashboardContext:
     gripper: RobotiqGripperModel
     remote_control: bool = True
     loaded_program: str = ""
-    powered: bool = True
+    loaded_installation: str = "default.installation"
     dropped_commands: set[int] = field(default_factory=set)
 
 
@@ -70,7 +71,7 @@ def reply(command: str, ctx: DashboardContext) -> tuple[str, bool]:
     if low == "is in remote control":
         return ("true" if ctx.remote_control else "false"), False
     if low == "robotmode":
-        return ("Robotmode: RUNNING" if ctx.powered else "Robotmode: POWER_OFF"), False
+        return f"Robotmode: {ROBOT_MODE_NAMES.get(st.robot_mode, 'RUNNING')}", False
     if low == "safetystatus":
         return f"Safetystatus: {SAFETY_MODE_NAMES.get(st.safety_mode, 'FAULT')}", False
     if low == "safetymode":
@@ -79,7 +80,8 @@ def reply(command: str, ctx: DashboardContext) -> tuple[str, bool]:
         running = st.runtime_state == RUNTIME_PLAYING
         return f"Program running: {'true' if running else 'false'}", False
     if low == "programstate":
-        name = st.program_name or "<unnamed>"
+        # PolyScope names the loaded program; a script sent to the script port has none.
+        name = ctx.loaded_program or "<unnamed>"
         if st.runtime_state == RUNTIME_PLAYING:
             return f"PLAYING {name}", False
         if st.runtime_state == RUNTIME_PAUSED:
@@ -98,6 +100,9 @@ def reply(command: str, ctx: DashboardContext) -> tuple[str, bool]:
     if low == "unlock protective stop":
         ctl.unlock_protective_stop()
         return "Protective stop releasing", False
+    if low.startswith("load installation ") and len(text) > 18:
+        ctx.loaded_installation = text[18:].strip()
+        return f"Loading installation: {ctx.loaded_installation}", False
     if low.startswith("load ") and len(text) > 5:
         ctx.loaded_program = text[5:].strip()
         return f"Loading program: {ctx.loaded_program}", False
@@ -106,14 +111,17 @@ def reply(command: str, ctx: DashboardContext) -> tuple[str, bool]:
             return f"Loaded program: {ctx.loaded_program}", False
         return "No program loaded", False
     if low == "isprogramsaved":
-        return f"true {ctx.loaded_program or '<unnamed>'}", False
+        # Nothing edits programs here, so the loaded one is always saved. ur_rtde looks for
+        # "True" in the reply.
+        return f"True {ctx.loaded_program or '<unnamed>'}", False
     if low == "power on":
-        ctx.powered = True
+        ctl.power_on()
         return "Powering on", False
     if low == "power off":
-        ctx.powered = False
+        ctl.power_off()
         return "Powering off", False
     if low == "brake release":
+        ctl.brake_release()
         return "Brake releasing", False
     if low == "close popup":
         return "closing popup", False
@@ -173,6 +181,8 @@ def _sim_command(text: str, low: str, ctx: DashboardContext) -> str:
             "safety_mode": st.safety_mode,
             "protective_stop": st.safety_mode == SAFETY_PROTECTIVE_STOP,
             "watchdog_hz": st.watchdog_hz,
+            "robot_mode": st.robot_mode,
+            "active_tcp": list(ctl.active_tcp),
             "tool_digital_outputs": st.tool_do,
             "gripper_position": round(ctx.gripper.position, 1),
         }

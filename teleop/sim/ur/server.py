@@ -43,6 +43,15 @@ _U_REPLY_VERSION = struct.Struct(">IIII")
 _REFUSED = ("NOT_FOUND", "IN_USE")
 _POSE_COMMANDS = frozenset({2, 3, 24})  # d0..d5 carry a pose
 _JOINT_COMMANDS = frozenset({1, 4, 11, 9})  # d0..d5 carry joints (or joint speeds)
+_IO_FIELDS = frozenset(
+    {
+        "standard_digital_output_mask",
+        "configurable_digital_output_mask",
+        "tool_digital_output_mask",
+        "standard_analog_output_mask",
+        "speed_slider_mask",
+    }
+)
 
 
 _REGISTER_PREFIXES = (
@@ -515,7 +524,13 @@ class ControllerSimulator:
                 self._event("command_dropped", {"cmd": COMMAND_NAMES.get(int(cmd), str(cmd))})
                 return
         effective_ns = received_ns + self.latency_ns
-        self._inputs.append((effective_ns, received_ns, values))
+        if self.latency_ns == 0 and _IO_FIELDS.intersection(values):
+            # An IO set (RTDEIOInterface) takes effect on arrival, so the next output package
+            # (within one cycle) reflects it, as on a controller; it carries no motion command.
+            with self.lock:
+                self.controller.apply_inputs(values, received_ns, effective_ns)
+        else:
+            self._inputs.append((effective_ns, received_ns, values))
         if self.recorder is not None:
             self._record_command(values, received_ns, effective_ns)
 
@@ -599,11 +614,18 @@ class ControllerSimulator:
                         self.controller.protective_stop(f"script {program.name}: protective_stop()")
                     continue
                 if not program.is_rtde_control:
-                    log.warning("script port %s: program %s is not simulated", peer, program.name)
+                    with self.lock:
+                        if program.effects is not None:
+                            self.controller.run_custom_program(program.name, program.effects)
+                        else:
+                            self.controller.script_error(program.name, program.unsupported)
                     continue
                 with self.lock:
                     self.controller.start_program(
-                        program.name, program.reg_offset_int, program.reg_offset_float
+                        program.name,
+                        program.reg_offset_int,
+                        program.reg_offset_float,
+                        program.path,
                     )
 
     # ------------------------------------------------------------------ gripper
