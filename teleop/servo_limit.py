@@ -103,8 +103,8 @@ def limit_velocity(
         s_dist = math.sqrt(sx * sx + sy * sy + sz * sz)
         if s_dist > 1e-12:
             ux, uy, uz = sx / s_dist, sy / s_dist, sz / s_dist
-            excess = wx * ux + wy * uy + wz * uz - min(
-                s_dist / dt, braking_speed(s_dist, a_max, dt)
+            excess = (
+                wx * ux + wy * uy + wz * uz - min(s_dist / dt, braking_speed(s_dist, a_max, dt))
             )
             if excess > 0.0:
                 wx, wy, wz = wx - ux * excess, wy - uy * excess, wz - uz * excess
@@ -184,9 +184,7 @@ class SetpointLimiter:
         """Forget the state: the arm was stopped or its link restarted."""
         self._seeded = False
 
-    def step(
-        self, target: Pose, velocity: Vec3 = _ZERO, stop_at: Vec3 | None = None
-    ) -> Pose:
+    def step(self, target: Pose, velocity: Vec3 = _ZERO, stop_at: Vec3 | None = None) -> Pose:
         """The next set-point toward ``target`` ``(x, y, z, rx, ry, rz)``, which moves at
         ``velocity`` (m/s, base frame; zero for a target that stands still) until it stops at
         ``stop_at`` (its position then; the stream never runs past it). Raises RuntimeError
@@ -231,9 +229,7 @@ class SetpointLimiter:
             rv = self._rv  # on the target orientation and at rest: nothing to turn
         else:
             rot_err = mat_to_rv(mul_t(self._target_r, self._r))
-            w = limit_velocity(
-                rot_err, self._w, dt, lim.max_angular_speed, lim.max_angular_accel
-            )
+            w = limit_velocity(rot_err, self._w, dt, lim.max_angular_speed, lim.max_angular_accel)
             self._w = w
             remaining = rot_err[0] - w[0] * dt, rot_err[1] - w[1] * dt, rot_err[2] - w[2] * dt
             if max(abs(remaining[0]), abs(remaining[1]), abs(remaining[2])) < 1e-12:
@@ -250,6 +246,10 @@ class SetpointLimiter:
             x == (tx, ty, tz) and self._r is self._target_r and v == _ZERO and self._w == _ZERO
         )
         return pose
+
+
+# Weight of each new receive gap in the mean frame interval (about the last 10 frames).
+INTERVAL_SMOOTHING = 0.1
 
 
 class MovingReference:
@@ -288,20 +288,29 @@ class MovingReference:
         self._v: Vec3 = _ZERO
         self._horizon = 0  # slots the reference moves on after its target arrived
         self._slots = 0
+        self._interval_ns = 0.0  # the frames' mean interval (0: not known yet)
 
     def new_target(self, pose: Pose, t_ns: int) -> None:
         """A new target, received at ``t_ns``."""
         last, gap_ns = self._pose, t_ns - self._t_ns
         self._v, self._horizon = _ZERO, 0
         if last is not None and 0 < gap_ns <= self._max_gap_ns:
-            inv = 1e9 / gap_ns
+            # Consecutive targets are one device frame apart, but they arrive with the host's
+            # jitter (5-14 ms apart for 8.3 ms frames here): over a gap shorter than the mean
+            # interval (frames bunched) the velocity would be overestimated, so it is taken
+            # over the mean; over a longer one (a frame lost) over the gap. The carry lasts
+            # the mean interval, not the last gap.
+            mean = self._interval_ns
+            mean = gap_ns if mean == 0.0 else mean + INTERVAL_SMOOTHING * (gap_ns - mean)
+            self._interval_ns = mean
+            inv = 1e9 / max(gap_ns, mean)
             v = ((pose[0] - last[0]) * inv, (pose[1] - last[1]) * inv, (pose[2] - last[2]) * inv)
             speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
             if speed > self._max_speed:
                 f = self._max_speed / speed
                 v = (v[0] * f, v[1] * f, v[2] * f)
             self._v = v
-            self._horizon = int(min(gap_ns / 1e9, self._max_horizon_s) / self._dt)
+            self._horizon = round(min(mean / 1e9, self._max_horizon_s) / self._dt)
         self._pose, self._t_ns, self._slots = pose, t_ns, 0
 
     def hold(self) -> None:
@@ -311,6 +320,7 @@ class MovingReference:
     def reset(self) -> None:
         """Forget the targets (a stop, a reconnect): the next one has no velocity."""
         self._pose, self._v, self._horizon = None, _ZERO, 0
+        self._interval_ns = 0.0
 
     def next(self) -> tuple[Pose, Vec3, Vec3]:
         """The reference for the next set-point, its velocity and the position where it will
