@@ -812,6 +812,11 @@ class Recorder:
     0.2 ms). Without a steady frame clock (no frames for ``4 * wake_interval_s``, or a period
     under ``min_cycle_s``) it wakes every
     ``wake_interval_s``.
+
+    Foxglove markers derived from ``/<arm>/target`` dicts (``/<arm>/target_pose`` and
+    ``/<arm>/palm``) are written for at most one target per ``marker_interval_s`` of log time
+    per arm (30 Hz by default, enough for a 3D view; 0 writes them for every target): at every
+    target they doubled the writer's cost of the targets.
     """
 
     def __init__(
@@ -833,6 +838,7 @@ class Recorder:
         cycle_delay_s: float = 0.004,
         min_cycle_s: float = 0.004,
         wake_interval_s: float = 0.02,
+        marker_interval_s: float = 1.0 / 30.0,
     ) -> None:
         if queue_size < 1:
             raise ValueError(f"queue_size must be >= 1, got {queue_size}")
@@ -863,6 +869,10 @@ class Recorder:
         self._cycle_delay_ns = round(cycle_delay_s * 1e9)
         self._min_cycle_ns = round(min_cycle_s * 1e9)
         self._wake_interval_ns = round(wake_interval_s * 1e9)
+        if not marker_interval_s >= 0:
+            raise ValueError(f"marker_interval_s must be >= 0, got {marker_interval_s}")
+        self._marker_interval_ns = round(marker_interval_s * 1e9)
+        self._marker_due: dict[str, int] = {}
 
         self._queue: collections.deque[_Item] = collections.deque()
         self._closed = False  # no more record() accepted
@@ -1158,7 +1168,12 @@ class Recorder:
             if topic == "/settings":
                 derived = scene_messages(str(message["toml"]), t)
             else:
-                derived = target_markers(topic[1 : -len("/target")], message, t)
+                arm = topic[1 : -len("/target")]
+                due = self._marker_due.get(arm, 0)
+                if log_time_ns < due and log_time_ns >= due - self._marker_interval_ns:
+                    return  # decimated (a time that went back resets the schedule)
+                self._marker_due[arm] = log_time_ns + self._marker_interval_ns
+                derived = target_markers(arm, message, t)
         except Exception:  # noqa: BLE001 - a payload it cannot read: no markers, no failure
             return
         for derived_topic, payload in derived:

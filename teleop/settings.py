@@ -206,8 +206,8 @@ class ArmsSettings(_Model):
         distance = math.dist(self.left.base_pose[:3], self.right.base_pose[:3])
         if distance < MIN_BASE_DISTANCE_M:
             raise ValueError(
-                f"left.base_pose and right.base_pose put the two bases {distance:.3f} m apart; "
-                f"they must be at least {MIN_BASE_DISTANCE_M:g} m apart (x, y, z in metres)"
+                f"arms.left.base_pose and arms.right.base_pose put the two bases {distance:.3f} m "
+                f"apart; they must be at least {MIN_BASE_DISTANCE_M:g} m apart (x, y, z in metres)"
             )
         return self
 

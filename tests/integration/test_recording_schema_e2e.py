@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import json
 import math
+import sys
 from pathlib import Path
 
 import pytest
@@ -26,7 +27,10 @@ from teleop.recorder import rotvec_to_quaternion
 from teleop.sim.tracking import TrackingSimulator
 from teleop.toolkit.session import iter_messages
 from teleop.watchdog import SafetyState
-from tests.recording_checks import schema_violations
+
+# The schema checker lives with the unit tests, which use it too.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "unit"))
+from recording_checks import schema_violations  # noqa: E402
 
 pytestmark = pytest.mark.integration
 
@@ -74,8 +78,11 @@ def test_every_recorded_message_validates_against_its_schema(tmp_path: Path) -> 
         assert counts[topic] > 0, f"{topic} missing: {dict(counts)}"
     for name in HOSTS:
         for kind in ("target", "setpoint", "telemetry", "tcp", "target_pose", "palm"):
-            assert counts[f"/{name}/{kind}"] > 50, f"/{name}/{kind}: {dict(counts)}"
-        assert counts[f"/{name}/target_pose"] == counts[f"/{name}/target"]
+            assert counts[f"/{name}/{kind}"] > 20, f"/{name}/{kind}: {dict(counts)}"
+        # Target and palm markers at most 30 Hz per arm (every 4th or 5th 120 Hz target).
+        markers = counts[f"/{name}/target_pose"]
+        assert markers == counts[f"/{name}/palm"]
+        assert counts[f"/{name}/target"] / 6 <= markers <= counts[f"/{name}/target"] / 3
     print("messages per topic:", json.dumps(dict(sorted(counts.items()))))
 
     transforms = {}
@@ -88,8 +95,8 @@ def test_every_recorded_message_validates_against_its_schema(tmp_path: Path) -> 
         elif topic == "/calibration":
             assert payload == {"left": None, "right": None}
     assert set(transforms) == {"base_left", "base_right"}
-    for name, pose in BASES.items():
-        tf = transforms[f"base_{name}"]
+    for side, pose in BASES.items():
+        tf = transforms[f"base_{side}"]
         assert tf["parent_frame_id"] == "world"
         assert [tf["translation"][k] for k in "xyz"] == pytest.approx(pose[:3])
         q = rotvec_to_quaternion(*pose[3:])

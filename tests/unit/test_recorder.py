@@ -110,7 +110,7 @@ def test_round_trip_every_topic(tmp_path: Path) -> None:
     }
     topics = [t for t in TOPICS if t != RECORDER_TOPIC and t not in derived] + ["/custom/thing"]
     n = 40
-    rec = Recorder(path, metadata={"operator": "test"})
+    rec = Recorder(path, metadata={"operator": "test"}, marker_interval_s=0.0)
     rec.start()
     for i in range(n):
         for topic in topics:

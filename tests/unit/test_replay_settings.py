@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from recording_checks import schema_violations
 from test_replay import synthetic_frames, write_session
 
 from teleop.cli import main as cli_main
@@ -14,7 +15,6 @@ from teleop.recorder import Recorder
 from teleop.replay import choose_settings, recorded_settings, replay
 from teleop.settings import Settings, settings_to_toml
 from teleop.toolkit.session import iter_messages
-from tests.recording_checks import schema_violations
 
 
 def _recorded(tmp_path: Path, gain: float) -> tuple[Path, Settings]:
@@ -98,7 +98,10 @@ def test_replay_output_is_monotonic_and_valid(tmp_path: Path) -> None:
     assert problems == []
     assert counts["/left/target"] == s.targets["left"] > 50
     assert counts["/tf"] == 2 and counts["/scene"] == 1
-    assert counts["/left/target_pose"] == counts["/left/palm"] == counts["/left/target"]
+    # Target and palm markers at 30 Hz per arm: every 3rd or 4th target of these 100 Hz frames.
+    markers = counts["/left/target_pose"]
+    assert markers == counts["/left/palm"]
+    assert counts["/left/target"] / 4 - 1 <= markers <= counts["/left/target"] / 3 + 1
     # Pinned at the source too, with frames 50 us apart (less than one engine step): the
     # payloads' mapped_ns never go back, and the recorder had nothing to reorder.
     fast = write_session(tmp_path / "fast.mcap", synthetic_frames(300, rate_hz=20_000.0))

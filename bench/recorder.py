@@ -1,0 +1,308 @@
+"""Benchmark: the recorder's cost per message, with its own MCAP writer
+(:mod:`teleop.mcap_writer`) and with the Foxglove SDK's (``foxglove-sdk`` on PyPI, Rust).
+
+The messages: a 120 Hz session as the daemon records it, per frame ``/hands`` (both hands),
+``/<arm>/target`` and ``/<arm>/setpoint`` for both arms, plus telemetry at 125 Hz per arm, and
+what the recorder derives (``/<arm>/tcp`` per telemetry, ``/<arm>/target_pose`` and
+``/<arm>/palm`` per target, at most 30 Hz per arm in the recorder): about 1 600 messages per
+recorded second for the writer rows (markers at every target). Every variant writes a
+real zstd-compressed, chunked (1 MiB) MCAP file in a temporary directory and is timed from the
+first message to the closed file, in CPU seconds of the whole process (``time.process_time``,
+so work on the SDK's own threads counts too), divided by the messages written; best of the
+repeats. The payloads are built beforehand (the same dicts for every variant) so the rows
+compare serialising and writing:
+
+* own writer: ``pydantic_core.to_json`` then :meth:`McapWriter.add_message` (the recorder's
+  path, :meth:`teleop.recorder.Recorder._add`);
+* SDK, bytes: the same ``pydantic_core.to_json`` bytes to ``foxglove.Channel.log``;
+* SDK, dict: the dict to ``foxglove.Channel.log``, which serialises it with ``json.dumps``.
+
+A last row times the whole writer-thread step of the real :class:`teleop.recorder.Recorder`
+(dataclass conversion, derived Foxglove messages, JSON, the own writer) per message written,
+from the objects the daemon passes to ``record()``.
+
+Run: ``python -m bench.recorder`` (``--quick``: 3 s of session, 2 repeats; else 20 s, 5).
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import math
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pydantic_core
+
+from bench.common import Row, row
+from teleop import kinematics
+from teleop.arms.base import SetpointSent, Telemetry
+from teleop.frames import Frame, Hand
+from teleop.mcap_writer import McapWriter
+from teleop.recorder import (
+    GENERIC_SCHEMA,
+    GENERIC_SCHEMA_NAME,
+    TOPICS,
+    Recorder,
+    SessionClock,
+    TopicSpec,
+    _zstd,
+    hands_message,
+    pose_in_frame,
+    setpoint_message,
+    target_markers,
+    telemetry_message,
+)
+
+FRAME_HZ = 120.0
+TELEMETRY_HZ = 125.0
+CHUNK = 1024 * 1024
+T0_NS = 1_000_000_000_000
+
+
+def session_items(seconds: float) -> list[tuple[str, Any, int]]:
+    """What the daemon passes to ``record()`` over ``seconds``: ``(topic, object, t_ns)``."""
+    items: list[tuple[str, Any, int]] = []
+    n_frames = int(seconds * FRAME_HZ)
+    for k in range(n_frames):
+        t = T0_NS + round(k * 1e9 / FRAME_HZ)
+        w = 2 * math.pi * 0.25 * k / FRAME_HZ
+        hands = tuple(
+            Hand(
+                id=i + 1,
+                type="left" if side == "left" else "right",
+                palm_position=(s * 100.0 + 80.0 * math.sin(w), 200.0, 30.0 * math.cos(w)),
+                palm_normal=(s * 0.819, -0.574, 0.0),
+                direction=(0.0, 0.0, -1.0),
+                grab_strength=0.1,
+                confidence=0.97,
+                pinch_strength=0.05,
+            )
+            for i, (side, s) in enumerate((("left", -1.0), ("right", 1.0)))
+        )
+        items.append(("/hands", Frame(id=k, timestamp_us=k * 8333, received_ns=t, hands=hands), t))
+        x0, y0, z0, rx, ry, rz = kinematics.HOME_POSE
+        pose = (x0 + 0.12 * math.sin(w), y0, z0 + 0.05 * math.cos(w), rx, ry, rz)
+        for arm in ("left", "right"):
+            target = {
+                "frame_id": k,
+                "frame_received_ns": t,
+                "mapped_ns": t + 400_000,
+                "pose": list(pose),
+                "hand_position": list(pose[:3]),
+                "clamped": False,
+            }
+            items.append((f"/{arm}/target", target, t + 400_000))
+            sent = SetpointSent(
+                arm=arm, frame_id=k, frame_received_ns=t, sent_ns=t + 700_000, pose=pose
+            )
+            items.append((f"/{arm}/setpoint", sent, t + 700_000))
+    for k in range(int(seconds * TELEMETRY_HZ)):
+        t = T0_NS + round(k * 1e9 / TELEMETRY_HZ) + 100_000
+        w = 2 * math.pi * 0.25 * k / TELEMETRY_HZ
+        x0, y0, z0, rx, ry, rz = kinematics.HOME_POSE
+        tcp = (x0 + 0.12 * math.sin(w), y0, z0, rx, ry, rz)
+        for arm in ("left", "right"):
+            reading = Telemetry(
+                tcp_pose=tcp,
+                joints=kinematics.HOME_Q,
+                robot_mode=7,
+                safety_mode=1,
+                runtime_state=2,
+                controller_time_s=k / TELEMETRY_HZ,
+                read_ns=t,
+            )
+            items.append((f"/{arm}/telemetry", reading, t))
+    items.sort(key=lambda item: item[2])
+    return items
+
+
+def payloads(items: list[tuple[str, Any, int]]) -> list[tuple[str, dict[str, Any], int]]:
+    """Every message the recorder writes for ``items``, as ``(topic, dict, t_ns)``."""
+    out: list[tuple[str, dict[str, Any], int]] = []
+    for topic, obj, t in items:
+        if isinstance(obj, Frame):
+            out.append((topic, hands_message(obj), t))
+        elif isinstance(obj, SetpointSent):
+            out.append((topic, setpoint_message(obj), t))
+        elif isinstance(obj, Telemetry):
+            arm = topic.split("/")[1]
+            out.append((topic, telemetry_message(obj), t))
+            out.append((f"/{arm}/tcp", pose_in_frame(obj.tcp_pose, f"base_{arm}", t), t))
+        else:
+            out.append((topic, obj, t))
+            out += [(d, p, t) for d, p in target_markers(topic.split("/")[1], obj, t)]
+    return out
+
+
+def _spec(topic: str) -> TopicSpec:
+    return TOPICS.get(topic) or TopicSpec(GENERIC_SCHEMA_NAME, GENERIC_SCHEMA)
+
+
+def _schema_bytes(spec: TopicSpec) -> bytes:
+    return json.dumps(spec.schema, separators=(",", ":")).encode()
+
+
+def write_own(path: Path, messages: list[tuple[str, dict[str, Any], int]]) -> None:
+    """The recorder's path: pydantic-core JSON into the own writer."""
+    with path.open("wb", buffering=0) as f:
+        writer = McapWriter(f, chunk_size=CHUNK, compress=_zstd())
+        writer.start(library="bench")
+        channels: dict[str, int] = {}
+        schemas: dict[str, int] = {}
+        sequence: dict[int, int] = {}
+        for topic, payload, t in messages:
+            channel = channels.get(topic)
+            if channel is None:
+                spec = _spec(topic)
+                schema = schemas.get(spec.schema_name)
+                if schema is None:
+                    schema = schemas[spec.schema_name] = writer.add_schema(
+                        spec.schema_name, "jsonschema", _schema_bytes(spec)
+                    )
+                channel = channels[topic] = writer.add_channel(topic, "json", schema)
+                sequence[channel] = 0
+            data = pydantic_core.to_json(payload, inf_nan_mode="constants")
+            writer.add_message(channel, sequence[channel], t, t, data)
+            sequence[channel] += 1
+        writer.finish()
+
+
+def write_sdk(
+    path: Path, messages: list[tuple[str, dict[str, Any], int]], *, as_bytes: bool
+) -> None:
+    """The Foxglove SDK's writer, its own context (no other sink), zstd, 1 MiB chunks."""
+    import foxglove
+    from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+    context = foxglove.Context()
+    options = MCAPWriteOptions(compression=MCAPCompression.Zstd, chunk_size=CHUNK)
+    writer = foxglove.open_mcap(path, allow_overwrite=True, context=context, writer_options=options)
+    channels: dict[str, Any] = {}
+    for topic, payload, t in messages:
+        channel = channels.get(topic)
+        if channel is None:
+            spec = _spec(topic)
+            schema = foxglove.Schema(
+                name=spec.schema_name, encoding="jsonschema", data=_schema_bytes(spec)
+            )
+            channel = channels[topic] = foxglove.Channel(
+                topic, schema=schema, message_encoding="json", context=context
+            )
+        if as_bytes:
+            channel.log(pydantic_core.to_json(payload, inf_nan_mode="constants"), log_time=t)
+        else:
+            channel.log(payload, log_time=t)
+    writer.close()
+
+
+def write_recorder(path: Path, items: list[tuple[str, Any, int]]) -> int:
+    """The real Recorder's writer-thread step over ``items``, synchronously; messages written."""
+    recorder = Recorder(path, clock=SessionClock(offset_ns=0), fsync=False, cycle_topic=None)
+    with path.open("wb", buffering=0) as f:
+        writer = McapWriter(f, chunk_size=CHUNK, compress=_zstd())
+        writer.start(library="bench")
+        for item in items:
+            recorder._write_item(writer, item)
+        writer.finish()
+    return recorder.stats().written
+
+
+def _cpu_us_per_message(fn: Callable[[], object], n: int, repeats: int) -> float:
+    best = math.inf
+    for _ in range(repeats):
+        gc.collect()
+        c0 = time.process_time()
+        fn()
+        best = min(best, time.process_time() - c0)
+    return best / n * 1e6
+
+
+def _check_readable(path: Path, expected: int) -> None:
+    """The file is a complete MCAP that the ``mcap`` package reads back with every message."""
+    from mcap.reader import make_reader
+
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics is not None
+    got = summary.statistics.message_count
+    if got != expected:
+        raise AssertionError(f"{path.name}: {got} messages in the file, {expected} written")
+
+
+def run(quick: bool) -> list[Row]:
+    """Rows: CPU µs per message for the own writer, the SDK with bytes and with dicts, the whole
+    recorder step; the SDK/own ratio and the file sizes per message."""
+    seconds, repeats = (3.0, 2) if quick else (20.0, 5)
+    items = session_items(seconds)
+    messages = payloads(items)
+    n = len(messages)
+    with tempfile.TemporaryDirectory(prefix="bench-recorder-") as tmp:
+        d = Path(tmp)
+        own_path, sdk_path, dict_path, rec_path = (
+            d / "own.mcap",
+            d / "sdk.mcap",
+            d / "sdk-dict.mcap",
+            d / "rec.mcap",
+        )
+        write_own(own_path, messages[:200])  # warm-up: imports, zstd, pydantic-core
+        write_sdk(sdk_path, messages[:200], as_bytes=True)
+        own = _cpu_us_per_message(lambda: write_own(own_path, messages), n, repeats)
+        sdk = _cpu_us_per_message(lambda: write_sdk(sdk_path, messages, as_bytes=True), n, repeats)
+        sdk_dict = _cpu_us_per_message(
+            lambda: write_sdk(dict_path, messages, as_bytes=False), n, repeats
+        )
+        written = write_recorder(rec_path, items)
+        full = _cpu_us_per_message(lambda: write_recorder(rec_path, items), written, repeats)
+        # The same without the derived target markers (targets on a topic that derives none),
+        # per recorded second: what /<arm>/target_pose and /<arm>/palm cost.
+        plain = [(t + "_" if t.endswith("/target") else t, o, ts) for t, o, ts in items]
+        plain_written = write_recorder(rec_path, plain)
+        full_cpu_s = full * written / 1e6 / seconds
+        plain_cpu_s = (
+            _cpu_us_per_message(lambda: write_recorder(rec_path, plain), plain_written, repeats)
+            * plain_written
+            / 1e6
+            / seconds
+        )
+        for path in (own_path, sdk_path, dict_path):
+            _check_readable(path, n)
+        sizes = {p.name: p.stat().st_size / n for p in (own_path, sdk_path)}
+    rate = n / seconds
+    return [
+        row(f"recorder own writer per message ({rate:.0f} msg/s session)", own, "µs", digits=2),
+        row("recorder foxglove-sdk writer, pydantic-core bytes, per message", sdk, "µs", digits=2),
+        row(
+            "recorder foxglove-sdk writer, dict (json.dumps), per message", sdk_dict, "µs", digits=2
+        ),
+        row(
+            "recorder foxglove-sdk bytes / own writer (CPU per message)",
+            sdk / own if own > 0 else math.nan,
+            "x",
+            digits=2,
+        ),
+        row("recorder writer-thread step per message written (own writer)", full, "µs", digits=2),
+        row(
+            "recorder writer-thread CPU at this rate (own writer)",
+            full_cpu_s * 100.0,
+            "% of a core",
+            digits=2,
+        ),
+        row(
+            "recorder writer-thread CPU of the target/palm markers",
+            (full_cpu_s - plain_cpu_s) * 100.0,
+            "% of a core",
+            digits=2,
+        ),
+        row("recorder file bytes per message, own writer", sizes["own.mcap"], "B", digits=1),
+        row("recorder file bytes per message, foxglove-sdk", sizes["sdk.mcap"], "B", digits=1),
+    ]
+
+
+if __name__ == "__main__":
+    for r in run("--quick" in sys.argv[1:]):
+        print(f"{r['name']:<72} {r['value']!s:>10} {r['unit']}")
