@@ -21,12 +21,14 @@ A last row times the whole writer-thread step of the real :class:`teleop.recorde
 (dataclass conversion, derived Foxglove messages, JSON, the own writer) per message written,
 from the objects the daemon passes to ``record()``.
 
+Without ``foxglove-sdk`` installed (it is not a dependency) the SDK rows are empty (None).
 Run: ``python -m bench.recorder`` (``--quick``: 3 s of session, 2 repeats; else 20 s, 5).
 """
 
 from __future__ import annotations
 
 import gc
+import importlib.util
 import json
 import math
 import sys
@@ -38,7 +40,7 @@ from typing import Any
 
 import pydantic_core
 
-from bench.common import Row, row
+from bench.common import Row, progress, row
 from teleop import kinematics
 from teleop.arms.base import SetpointSent, Telemetry
 from teleop.frames import Frame, Hand
@@ -250,12 +252,22 @@ def run(quick: bool) -> list[Row]:
             d / "rec.mcap",
         )
         write_own(own_path, messages[:200])  # warm-up: imports, zstd, pydantic-core
-        write_sdk(sdk_path, messages[:200], as_bytes=True)
         own = _cpu_us_per_message(lambda: write_own(own_path, messages), n, repeats)
-        sdk = _cpu_us_per_message(lambda: write_sdk(sdk_path, messages, as_bytes=True), n, repeats)
-        sdk_dict = _cpu_us_per_message(
-            lambda: write_sdk(dict_path, messages, as_bytes=False), n, repeats
-        )
+        sdk = sdk_dict = math.nan
+        if importlib.util.find_spec("foxglove") is not None:
+            write_sdk(sdk_path, messages[:200], as_bytes=True)
+            sdk = _cpu_us_per_message(
+                lambda: write_sdk(sdk_path, messages, as_bytes=True), n, repeats
+            )
+            sdk_dict = _cpu_us_per_message(
+                lambda: write_sdk(dict_path, messages, as_bytes=False), n, repeats
+            )
+            for path in (sdk_path, dict_path):
+                _check_readable(path, n)
+        else:
+            progress(
+                "recorder: foxglove-sdk is not installed (pip install foxglove-sdk): no SDK rows"
+            )
         written = write_recorder(rec_path, items)
         full = _cpu_us_per_message(lambda: write_recorder(rec_path, items), written, repeats)
         # The same without the derived target markers (targets on a topic that derives none),
@@ -269,9 +281,10 @@ def run(quick: bool) -> list[Row]:
             / 1e6
             / seconds
         )
-        for path in (own_path, sdk_path, dict_path):
-            _check_readable(path, n)
-        sizes = {p.name: p.stat().st_size / n for p in (own_path, sdk_path)}
+        _check_readable(own_path, n)
+        sizes = {
+            p.name: p.stat().st_size / n if p.exists() else math.nan for p in (own_path, sdk_path)
+        }
     rate = n / seconds
     return [
         row(f"recorder own writer per message ({rate:.0f} msg/s session)", own, "µs", digits=2),
