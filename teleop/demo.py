@@ -248,7 +248,7 @@ def _run_in(workdir: Path, duration_s: float, config: str | None, keep: bool, ve
             problems.append("the recorded session could not be analysed")
     elif signalled:
         print(f"\nstopped by {service._stop_reason}: no analysis of the partial session")
-    _print_verdict(problems, log_path)
+    _print_verdict(problems, log_path, warned=len(watch.unplanned))
     if keep:
         print(f"\nsession recording: {service.session_path}\nlogs: {log_path}")
     else:
@@ -258,7 +258,7 @@ def _run_in(workdir: Path, duration_s: float, config: str | None, keep: bool, ve
     return 1 if problems and not signalled else 0
 
 
-def _print_verdict(problems: list[str], log_path: Path) -> None:
+def _print_verdict(problems: list[str], log_path: Path, *, warned: int = 0) -> None:
     """Say whether the session ran as planned; if not, why, with the daemon's last warnings."""
     if not problems:
         print("\nthe session ran as planned: both arms in RUN from the first frames to the end")
@@ -266,7 +266,7 @@ def _print_verdict(problems: list[str], log_path: Path) -> None:
     print("\nWARNING: the session did not run as planned; figures above cover RUN only:")
     for problem in problems:
         print(f"  - {problem}")
-    for problem in problems:
+    for problem in problems[warned:]:  # the first ``warned`` were on stderr as they happened
         _warn(problem)
     warnings = []
     try:
@@ -280,10 +280,19 @@ def _print_verdict(problems: list[str], log_path: Path) -> None:
     except OSError:
         return
     if warnings:
-        print("  the daemon's last warnings and errors:")
-        for entry in warnings[-8:]:
+        # One line per event name (its last occurrence, with a count), so a repeated warning
+        # does not hide the others.
+        last: dict[str, tuple[int, dict[str, Any]]] = {}
+        for entry in warnings:
+            name = str(entry.get("event"))
+            last[name] = (last.get(name, (0, entry))[0] + 1, entry)
+        print("  the daemon's warnings and errors (last of each kind):")
+        for count, entry in sorted(last.values(), key=lambda ce: str(ce[1].get("timestamp")))[-8:]:
             fields = {k: v for k, v in entry.items() if k not in ("event", "level", "timestamp")}
-            print(f"    {entry['level']:<7} {entry.get('event')}  {json.dumps(fields)[:200]}")
+            times = f" x{count}" if count > 1 else ""
+            print(
+                f"    {entry['level']:<7} {entry.get('event')}{times}  {json.dumps(fields)[:160]}"
+            )
 
 
 def _print_summary(service: Service) -> None:

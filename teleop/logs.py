@@ -194,6 +194,16 @@ def configure_logging(
     teleop_logger.setLevel(threshold)
 
 
+def reset_logging() -> None:
+    """Undo `configure_logging`: structlog's defaults, no handler on the ``teleop`` logger."""
+    global _handler
+    structlog.reset_defaults()
+    if _handler is not None:
+        logging.getLogger("teleop").removeHandler(_handler)
+        _handler = None
+    logging.getLogger("teleop").setLevel(logging.NOTSET)
+
+
 def get_logger(name: str) -> structlog.typing.FilteringBoundLogger:
     """A lazy logger bound to ``component=name``: it follows later `configure_logging` calls."""
     logger: structlog.typing.FilteringBoundLogger = structlog.get_logger(component=name)
