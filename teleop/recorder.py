@@ -26,6 +26,17 @@ session (:class:`SessionClock`). Log times are therefore real dates (Foxglove sh
 times) yet never jump with NTP adjustments, and the payloads keep their raw monotonic ns fields.
 The offset is stored in the file's ``teleop`` metadata record (``clock_offset_ns``).
 
+Order: log times never go back within a channel; a message whose log time is earlier than its
+channel's previous one is written at that previous time (its payload keeps its own ``*_ns``
+fields) and counted in ``reordered``.
+
+Derived Foxglove messages (written by the writer thread, so the service records nothing more):
+a ``Telemetry`` on ``/<arm>/telemetry`` also gives ``/<arm>/tcp``; a ``/settings`` payload gives
+the transform tree (``/tf``, ``foxglove.FrameTransform`` world -> ``base_<arm>`` from
+``arms.<arm>.base_pose``) and the workspaces (``/scene``, ``foxglove.SceneUpdate``); a
+``/<arm>/target`` dict gives ``/<arm>/target_pose`` and ``/<arm>/palm`` at most every
+``marker_interval_s``. One Foxglove 3D panel in frame ``world`` then shows both arms.
+
 Unknown topics: topics outside :data:`TOPICS` are accepted and registered on first use with a
 generic object schema (``teleop.Any``); ``record`` never raises into the control path, whatever
 the topic or payload. Payloads that cannot be serialised are counted in ``failed``; non-finite
