@@ -236,7 +236,7 @@ def _run_in(workdir: Path, duration_s: float, config: str | None, keep: bool, ve
     if not signalled:
         if not completed:
             problems.append(
-                f"the daemon ended before the {duration_s:.0f} s were over "
+                f"the daemon did not run the {duration_s:.0f} s to a clean end "
                 f"(exit code {service.exit_code}, reason: {service._stop_reason or 'fault'})"
             )
         for arm in ARM_NAMES:
@@ -248,7 +248,10 @@ def _run_in(workdir: Path, duration_s: float, config: str | None, keep: bool, ve
             problems.append("the recorded session could not be analysed")
     elif signalled:
         print(f"\nstopped by {service._stop_reason}: no analysis of the partial session")
-    _print_verdict(problems, log_path, warned=len(watch.unplanned))
+    if signalled and not problems:
+        print(f"\nno unplanned safety transition before {service._stop_reason} stopped the demo")
+    else:
+        _print_verdict(problems, log_path, warned=len(watch.unplanned))
     if keep:
         print(f"\nsession recording: {service.session_path}\nlogs: {log_path}")
     else:
