@@ -133,3 +133,32 @@ def test_target_markers_are_decimated_to_30_hz(tmp_path: Path) -> None:
         palms = [p for t, _, p in iter_messages(path) if t == "/left/palm"]
         assert palms[1]["pose"]["position"]["z"] == 0.25
         assert palms[1]["frame_id"] == "base_left"
+
+
+def test_layout_file_uses_recorded_channels() -> None:
+    """docs/foxglove-layout.json: its 3D panel follows the world frame and shows only channels
+    the recorder writes (the scene, both arms' TCP, target and palm); every plotted path and the
+    raw-messages topic are recorded channels too."""
+    import json
+    import re
+
+    layout = json.loads(
+        (Path(__file__).resolve().parents[2] / "docs" / "foxglove-layout.json").read_text()
+    )
+    from teleop.recorder import TOPICS
+
+    panels = layout["configById"]
+    three_d = panels["3D!teleop"]
+    assert three_d["followTf"] == "world"
+    shown = set(three_d["topics"])
+    assert shown <= set(TOPICS)
+    assert {"/scene", "/left/tcp", "/right/tcp", "/left/palm", "/right/target_pose"} <= shown
+    paths = [p["value"] for c in panels.values() for p in c.get("paths", [])]
+    paths += [c["topicPath"] for c in panels.values() if "topicPath" in c]
+    assert paths
+    for value in paths:
+        topic = re.match(r"(/[a-z_/]+?)(\.|$)", value)
+        assert topic is not None and topic[1] in TOPICS, value
+    # Every panel in the tree has a config, and every config is in the tree.
+    tree = json.dumps(layout["layout"])
+    assert set(re.findall(r'"([A-Za-z0-9]+![A-Za-z0-9_]+)"', tree)) == set(panels)
