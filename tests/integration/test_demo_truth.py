@@ -3,10 +3,12 @@
 * A protective stop injected at one controller simulator mid-session (its dashboard's
   ``sim protective stop``) is printed as a warning with its cause, the demo exits 1, and every
   line of the daemon's log is a JSON object whose safety events carry the documented levels.
+* The tracking simulator stalled (SIGSTOP) mid-session: the FREEZE is an unplanned warning
+  too, and exit 1.
 * Without ``--keep`` the work folder is gone afterwards, and the exit code agrees with the
   verdict printed.
 
-UR controller simulators on 127.0.0.161-164 (one address each); the tracking simulator on a
+UR controller simulators on 127.0.0.161-166 (one address each); the tracking simulator on a
 free port of 127.0.0.1.
 """
 
@@ -15,8 +17,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -200,3 +204,65 @@ def test_without_keep_the_work_folder_is_removed_and_the_exit_code_matches_the_v
         assert "the session ran as planned" in text_out, text_out[-1500:]
     else:
         assert "did not run as planned" in text_out, text_out[-1500:]
+
+
+def _child_with(parent: int, needle: str) -> int:
+    """The pid of ``parent``'s child process whose command line contains ``needle``."""
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+            cmdline = Path(f"/proc/{entry}/cmdline").read_bytes().replace(b"\0", b" ")
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        if ppid == parent and needle.encode() in cmdline:
+            return int(entry)
+    raise AssertionError(f"no child of {parent} running {needle!r}")
+
+
+def test_tracking_stalled_mid_demo_is_an_unplanned_freeze_and_exits_1(tmp_path: Path) -> None:
+    """The tracking simulator stopped (SIGSTOP) for 1 s mid-demo: the FREEZE it causes is
+    printed as a warning with its cause, the demo exits 1, and the log's FREEZE transitions
+    are at info (only HALT and PROTECTIVE_STOP are warnings in the log)."""
+    hosts = ("127.0.0.165", "127.0.0.166")
+    config = _config(tmp_path, hosts)
+    workdir = tmp_path / "demo"
+    proc, out, err, threads = _start(
+        ["--duration", "8", "--keep", str(workdir), "--config", str(config)],
+        tmp_path,
+        child_env(),
+    )
+    try:
+        wait_for(
+            lambda: (
+                any(
+                    r.get("cmd") == "servoL"
+                    for r in read_jsonl(workdir / f"ur-{ARM_NAMES[0]}.jsonl")
+                )
+                or proc.poll() is not None
+            ),
+            STREAMING_TIMEOUT_S,
+            "servoL at the left controller simulator",
+        )
+        assert proc.poll() is None, "the demo ended early:\n" + "\n".join(err[-20:])
+        tracking = _child_with(proc.pid, "tracking")
+        os.kill(tracking, signal.SIGSTOP)
+        try:
+            time.sleep(1.0)  # five times the 0.2 s occlusion timeout
+        finally:
+            os.kill(tracking, signal.SIGCONT)
+    finally:
+        _finish(proc, threads, 60.0)
+    text_err = "\n".join(err)
+    assert proc.returncode == 1, (proc.returncode, "\n".join(out)[-1500:], text_err[-1500:])
+    warned = [line for line in err if "WARNING: not planned" in line and "FREEZE" in line]
+    assert warned, text_err[-2000:]
+    entries = [
+        json.loads(raw) for raw in (workdir / "daemon.log").read_text(encoding="utf-8").splitlines()
+    ]
+    freezes = [
+        e for e in entries if e["event"] == "safety.transition" and e["to_state"] == "FREEZE"
+    ]
+    assert freezes and all(e["level"] == "info" and e["cause"] for e in freezes), freezes
