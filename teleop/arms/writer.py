@@ -9,7 +9,7 @@ runs a fixed-rate loop at the controller's rate that
   updating the target, so the held pose keeps being streamed and the robot-side watchdog
   stays fed);
 - in ``servo_stop`` calls servoStop once and then only feeds the watchdog;
-- in ``protective_stop`` asks the driver for the protective stop once and then only feeds the watchdog.
+- in ``protective_stop`` asks the driver for the protective stop once, then sends nothing.
 
 Set-points go out on a grid of one per servo period, each one period of limited motion from
 the previous one: every set-point within ``v_max * dt`` of the last and every implied
