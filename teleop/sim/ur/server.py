@@ -392,11 +392,19 @@ class ControllerSimulator:
             self._rtde_conns[conn.conn_id] = conn
         self._event("rtde_connected", {"conn": conn.conn_id, "peer": peer})
         buffer = bytearray()
+        quickack = getattr(socket, "TCP_QUICKACK", None)
         try:
             while not self._stopping.is_set():
                 chunk = sock.recv(65536)
                 if not chunk:
                     return
+                if quickack is not None and not conn.started:
+                    # Acknowledge at once (Linux clears this after each read): a client that
+                    # sends two small packages in a row without TCP_NODELAY (RTDEIOInterface)
+                    # otherwise holds the second until the delayed ACK, 40 ms later. A started
+                    # connection has its ACKs carried by the output stream.
+                    with contextlib.suppress(OSError):
+                        sock.setsockopt(socket.IPPROTO_TCP, quickack, 1)
                 buffer += chunk
                 while len(buffer) >= 3:
                     size, msg_type = rtde.HEADER.unpack_from(buffer)
