@@ -107,7 +107,7 @@ class _Watch:
             match = _TRANSITION.match(text)
             if match is not None and match["dst"] == "RUN":
                 self.reached_run.add(match["arm"])
-            elif stopping or service._stop.is_set():  # the shutdown's own (signal, fault)
+            elif stopping or service.stop_requested:  # the shutdown's own (signal, fault)
                 self.at_shutdown.append(text)
             else:
                 self._unplanned(f"at {at:.1f} s: {text}")
@@ -231,13 +231,13 @@ def _run_in(workdir: Path, duration_s: float, config: str | None, keep: bool, ve
         _progress("simulators stopped")
     finally:
         log_file.close()
-    signalled = service._stop_reason in ("SIGINT", "SIGTERM")
+    signalled = service.stop_reason in ("SIGINT", "SIGTERM")
     problems = list(watch.unplanned)
     if not signalled:
         if not completed:
             problems.append(
                 f"the daemon did not run the {duration_s:.0f} s to a clean end "
-                f"(exit code {service.exit_code}, reason: {service._stop_reason or 'fault'})"
+                f"(exit code {service.exit_code}, reason: {service.stop_reason or 'fault'})"
             )
         for arm in ARM_NAMES:
             if arm not in watch.reached_run:
@@ -247,9 +247,9 @@ def _run_in(workdir: Path, duration_s: float, config: str | None, keep: bool, ve
         if not _print_analysis(service.session_path):
             problems.append("the recorded session could not be analysed")
     elif signalled:
-        print(f"\nstopped by {service._stop_reason}: no analysis of the partial session")
+        print(f"\nstopped by {service.stop_reason}: no analysis of the partial session")
     if signalled and not problems:
-        print(f"\nno unplanned safety transition before {service._stop_reason} stopped the demo")
+        print(f"\nno unplanned safety transition before {service.stop_reason} stopped the demo")
     else:
         _print_verdict(problems, log_path, warned=len(watch.unplanned))
     if keep:

@@ -64,7 +64,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
@@ -709,6 +709,15 @@ class ArmMapping:
             f.reset()
         self._engaged = True
         self._needs_anchor = True
+
+    def set_gain(self, gain: float) -> None:
+        """A new relative-mode gain (hand mm -> arm mm), from the next step on; ``params``
+        keeps the record of it. The caller re-anchors (``engage``) so the change never jumps.
+        Raises ValueError for a gain that is not finite and positive."""
+        if not (math.isfinite(gain) and gain > 0.0):
+            raise ValueError(f"gain must be finite and > 0, got {gain!r}")
+        self.params = replace(self.params, gain=gain)
+        self._gain_m = gain * MM_TO_M
 
     def disengage(self) -> None:
         """Stop mapping: :meth:`step` returns None until the next :meth:`engage`."""

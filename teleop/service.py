@@ -236,6 +236,16 @@ class Service:
 
     # -- public ----------------------------------------------------------------------------
 
+    @property
+    def stop_requested(self) -> bool:
+        """True once a stop was asked for (signal, fault, operator, caller)."""
+        return self._stop.is_set()
+
+    @property
+    def stop_reason(self) -> str:
+        """Why the stop was asked for ("" before one; "SIGINT", "SIGTERM", a fault's cause...)."""
+        return self._stop_reason
+
     def request_stop(self, reason: str = "requested") -> None:
         """Start a graceful stop (idempotent)."""
         if not self._stop.is_set():
@@ -279,7 +289,7 @@ class Service:
         fault: BaseException | None = None
         control: ControlServer | None = None
         try:
-            self._start_recorder()
+            self.start_recording()
             if self._start_halted:
                 # Latched before any arm can run: an operator resume is needed first.
                 result = self.engine.on_operator("halt", self._now())
@@ -341,7 +351,8 @@ class Service:
 
     # -- start and stop ----------------------------------------------------------------------
 
-    def _start_recorder(self) -> None:
+    def start_recording(self) -> None:
+        """Open ``session_path`` and record into it (the settings and calibration first)."""
         if self.session_path is None:
             return
         self.session_path.parent.mkdir(parents=True, exist_ok=True)

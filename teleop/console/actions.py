@@ -22,7 +22,6 @@ close the old file from a worker thread, so the loop never waits for the disk.
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import datetime as dt
 import sys
 import time
@@ -43,7 +42,6 @@ log = get_logger("teleop.console")
 
 EXTRA_COMMANDS: frozenset[str] = frozenset({"gain", "session_start", "session_stop"})
 OPERATOR_TOPIC = "/operator"
-MM_TO_M = 1e-3
 
 _session_locks: weakref.WeakKeyDictionary[Service, asyncio.Lock] = weakref.WeakKeyDictionary()
 
@@ -100,15 +98,7 @@ def _reply(service: Service, ok: bool, message: str, **extra: Any) -> dict[str, 
 
 def _set_mapping_gain(mapping: ArmMapping, gain: float) -> None:
     """Give one arm's mapping a new relative-mode gain (its params stay the record of it)."""
-    setter = getattr(mapping, "set_gain", None)
-    if callable(setter):
-        setter(gain)
-        return
-    # ArmMapping keeps k pre-multiplied by mm -> m (``_gain_m``) beside its frozen params.
-    if not hasattr(mapping, "_gain_m"):
-        raise RuntimeError("this mapping has no live gain (ArmMapping._gain_m is gone)")
-    mapping.params = dataclasses.replace(mapping.params, gain=gain)
-    mapping._gain_m = gain * MM_TO_M
+    mapping.set_gain(gain)
 
 
 def set_gain(service: Service, gain: float) -> dict[str, Any]:
@@ -174,7 +164,7 @@ async def start_session(service: Service) -> dict[str, Any]:
     )
     service.session_path = path
     try:
-        service._start_recorder()  # the service's own start: /settings and /calibration first
+        service.start_recording()  # the service's own start: /settings and /calibration first
     except OSError as exc:
         service.recorder = None
         return _reply(service, False, f"cannot start a recording at {path}: {exc}")
