@@ -213,6 +213,22 @@ def test_relative_mode_maps_offsets_with_gain() -> None:
     assert not out[-1].clamped
 
 
+def test_set_gain_applies_from_the_next_anchor_and_rejects_bad_values() -> None:
+    """A live gain change (the console's): re-anchored, offsets scale with the new gain; the
+    params record it; zero, negative and non-finite gains are refused, the old one kept."""
+    m = ArmMapping(fast_params(gain=1.5))
+    m.set_gain(2.0)
+    assert m.params.gain == 2.0
+    m.engage(HOME)
+    out = run(m, [hand((0.0, 200.0, 0.0))] + [hand((20.0, 230.0, -40.0))] * 5)
+    expected = np.array(HOME[:3]) + 2.0 * leap_to_robot_axes([20.0, 30.0, -40.0])
+    assert np.allclose(out[-1].pose[:3], expected, atol=1e-12)
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="gain"):
+            m.set_gain(bad)
+    assert m.params.gain == 2.0
+
+
 def test_relative_mode_uses_the_calibrated_rotation() -> None:
     """With a similarity the hand offset is turned by its rotation R (scale unused)."""
     rot = rotvec_to_matrix([0.0, 0.0, math.pi / 2])
