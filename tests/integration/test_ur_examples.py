@@ -393,3 +393,26 @@ def test_dashboard_replies_as_documented() -> None:
             assert dashboard.getLoadedProgram().strip() == "Loaded program: pick.urp"
         finally:
             dashboard.disconnect()
+
+
+def test_move_until_contact_stops_at_the_virtual_surface() -> None:
+    """With --contact-surface-z, moveUntilContact moves down at the given speed and ends at
+    rest where the TCP met the surface (within one cycle's travel), returning True."""
+    host = "127.0.0.186"
+    surface = 0.2
+    with start_ur_sim(host, "--contact-surface-z", str(surface)):
+        control = rtde_control.RTDEControlInterface(host)
+        receive = rtde_receive.RTDEReceiveInterface(host)
+        try:
+            start = receive.getActualTCPPose()
+            assert start[2] > surface + 0.02
+            assert control.moveUntilContact([0.0, 0.0, -0.05, 0.0, 0.0, 0.0]) is True
+            _settle(receive)
+            pose = receive.getActualTCPPose()
+            assert surface - 0.05 * CYCLE_S - 1e-5 <= pose[2] <= surface + 1e-5
+            assert math.dist(pose[:2], start[:2]) < 0.005
+            assert control.isProgramRunning()
+        finally:
+            control.stopScript()
+            control.disconnect()
+            receive.disconnect()

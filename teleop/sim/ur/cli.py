@@ -93,6 +93,14 @@ def build_parser(prog: str = "teleop sim ur") -> argparse.ArgumentParser:
         help="constant offset added to the reported actual TCP position",
     )
     parser.add_argument(
+        "--contact-surface-z",
+        type=float,
+        default=None,
+        metavar="METRES",
+        help="a virtual horizontal surface at this base-frame height: moveUntilContact stops "
+        "where the TCP reaches it (without it, moveUntilContact fails as not modelled)",
+    )
+    parser.add_argument(
         "--no-remote-control",
         action="store_true",
         help="answer 'false' to the dashboard's 'is in remote control'",
@@ -135,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         tcp_offset_mm=args.tcp_offset_mm,
         remote_control=not args.no_remote_control,
         record_path=args.record,
+        contact_surface_z=args.contact_surface_z,
     )
     done = threading.Event()
 

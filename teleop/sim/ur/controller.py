@@ -117,9 +117,7 @@ COMMAND_NAMES: dict[int, str] = {
 # the getters), never a success with nothing happening. A real-time one (forceMode,
 # toolContact, getJointTorques, direct torque and the dynamics getters) returns True once,
 # as ur_rtde does not wait for those, and every later call fails.
-UNMODELLED_COMMANDS = frozenset(
-    {6, 12, 18, 25, 38, 51, 52, 56, 57, 62, 63, 64, 66, 67, 68, 69, 70, 71}
-)
+UNMODELLED_COMMANDS = frozenset({6, 12, 18, 25, 38, 52, 56, 57, 62, 63, 64, 66, 67, 68, 69, 70, 71})
 # Commands that only set a parameter of something not modelled (force-mode damping and gain,
 # gravity direction, zeroing an F/T sensor that reads zero): done, with no effect.
 PARAMETER_COMMANDS = frozenset({8, 20, 21, 59})
@@ -246,6 +244,7 @@ class Controller:
         initial_q: tuple[float, ...] = kin.HOME_Q,
         tcp_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
         events: EventSink | None = None,
+        contact_surface_z: float | None = None,
     ) -> None:
         if rate_hz <= 0 or not math.isfinite(rate_hz):
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz}")
@@ -259,6 +258,11 @@ class Controller:
         self.bit_registers: dict[int, bool] = {}  # not modelled: every bit register reads False
         self.double_out: dict[int, float] = {}
         self._events = events or (lambda _name, _fields: None)
+        # A virtual horizontal surface (base frame z, m) that moveUntilContact finds; None: no
+        # contact model (moveUntilContact then fails as not modelled).
+        self.contact_surface_z = contact_surface_z
+        self._contact_pending = False  # moveUntilContact moving toward the surface
+        self._contact_q: np.ndarray | None = None  # where contact was first seen
         self._now = 0.0
         self._now_ns = 0
         self._move: _Move | None = None
@@ -462,6 +466,8 @@ class Controller:
         st.watchdog_hz = 0.0
         st.blocked = False
         st.executing = False
+        self._contact_pending = False
+        self._contact_q = None
         if self._async_running:
             self._async_running = False
             self._write_async(-1)
@@ -687,6 +693,8 @@ class Controller:
         if cmd == 41:
             self._start_jog()
             return False
+        if cmd == 51 and self.contact_surface_z is not None:
+            return self._start_move_until_contact()
         if cmd in PARAMETER_COMMANDS or cmd in (19, 53):  # parameters; end teach/freedrive
             return False
         if cmd in (17, 65):  # setPayload / setTargetPayload
@@ -823,6 +831,36 @@ class Controller:
             self._async_running = True
             self._write_async(0)
         return not asynchronous
+
+    def _start_move_until_contact(self) -> bool:
+        """moveUntilContact(xd, direction, acc): speedL at xd until the TCP reaches the virtual
+        surface, then stopl(3) and a moveL back to where contact was first seen (blocking)."""
+        st = self.state
+        self._abort_move()
+        accel = self._in_double(12)
+        self._speed_accel = accel if accel > 0 else 0.5
+        self._speed_tool = self._in_vector(0)
+        st.mode = "speed"
+        self._contact_pending = True
+        self._contact_q = None
+        return True
+
+    def _on_contact(self) -> None:
+        self._contact_pending = False
+        self._contact_q = self.state.q.copy()
+        self._events("contact", {"tcp": list(self._tool_pose())})
+        self._begin_stop(3.0 / TOOL_LEVER_M)
+        if self.state.mode == "idle":
+            self._return_to_contact()
+
+    def _return_to_contact(self) -> None:
+        contact_q, self._contact_q = self._contact_q, None
+        assert contact_q is not None
+        move = self._plan_move(4, contact_q, 0.1, 1.2, self.state.q.copy())
+        if move is None:
+            return
+        self._move = move
+        self.state.mode = "move"
 
     def _advance_path(self) -> None:
         move = self._path.pop(0)
@@ -988,7 +1026,10 @@ class Controller:
             if new_speed <= 0.0:
                 st.mode = "idle"
                 st.qd = np.zeros(6)
-                self._finish_blocking()
+                if self._contact_q is not None:
+                    self._return_to_contact()  # moveUntilContact: back to the contact point
+                else:
+                    self._finish_blocking()
         lower = np.array(kin.JOINT_LOWER)
         upper = np.array(kin.JOINT_UPPER)
         st.q = np.clip(st.q, lower, upper)
@@ -1005,6 +1046,10 @@ class Controller:
             self._tcp_cache = self._flange_pose_cache = self._tool_pose_cache = None
             self._at_rest = False
         self._tcp_speed = self._fk_jac @ st.qd
+        if self._contact_pending:  # only during moveUntilContact
+            surface = self.contact_surface_z
+            if surface is not None and self._tool_pose()[2] <= surface:
+                self._on_contact()
 
     # ------------------------------------------------------------------ outputs
     def tcp_pose(self) -> tuple[float, ...]:

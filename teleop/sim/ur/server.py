@@ -111,6 +111,7 @@ class ControllerSimulator:
         tcp_offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0),
         remote_control: bool = True,
         record_path: str | Path | None = None,
+        contact_surface_z: float | None = None,
         initial_q: tuple[float, ...] = kin.HOME_Q,
         rtde_port: int = RTDE_PORT,
         dashboard_port: int = DASHBOARD_PORT,
@@ -137,7 +138,11 @@ class ControllerSimulator:
         self.lock = threading.RLock()
         offset_m = (tcp_offset_mm[0] / 1000.0, tcp_offset_mm[1] / 1000.0, tcp_offset_mm[2] / 1000.0)
         self.controller = Controller(
-            rate_hz=rate_hz, initial_q=initial_q, tcp_offset=offset_m, events=self._event
+            rate_hz=rate_hz,
+            initial_q=initial_q,
+            tcp_offset=offset_m,
+            events=self._event,
+            contact_surface_z=contact_surface_z,
         )
         self.gripper = RobotiqGripperModel()
         self.dashboard = DashboardContext(self.controller, self.gripper, remote_control)
