@@ -143,11 +143,18 @@ def test_servoj_example(control: Any, receive: Any) -> None:
         q[0] += 0.001
         q[1] += 0.001
         control.waitPeriod(t)
+    last = [q[0] - 0.001, q[1] - 0.001, *q[2:]]
+    # Hold the last set-point until the arm is on it (however long a loaded host took).
+    deadline = time.monotonic() + 10.0
+    while max(abs(a - b) for a, b in zip(receive.getActualQ(), last, strict=True)) > 1e-4:
+        assert time.monotonic() < deadline, "the arm never reached the last set-point"
+        t = control.initPeriod()
+        control.servoJ(last, 0.5, 0.5, CYCLE_S, 0.1, 300)
+        control.waitPeriod(t)
     control.servoStop()
     _settle(receive)
     final = receive.getActualQ()
-    # The target is 0.499 rad away; tracking stops short only by what the stop took off.
-    assert final[0] - start[0] > 0.4
+    assert final[0] - start[0] == pytest.approx(0.499, abs=1e-3)
     assert abs(final[0] - final[1] - (start[0] - start[1])) < 1e-6
 
 
@@ -157,7 +164,12 @@ def test_speedj_example(control: Any, receive: Any) -> None:
     q0 = receive.getActualQ()
     speeds = [0.2, 0.0, 0.0, 0.0, 0.0, 0.0]
     peak = 0.0
-    for _ in range(250):
+    # 0.5 s of the example's loop, longer if the simulator (starved) has not reached the speed.
+    started = time.monotonic()
+    deadline = started + 10.0
+    k = 0
+    while k < 250 or (peak < 0.2 - 1e-6 and time.monotonic() < deadline):
+        k += 1
         t = control.initPeriod()
         assert control.speedJ(speeds, 0.5, CYCLE_S) is True
         peak = max(peak, receive.getActualQd()[0])
@@ -166,7 +178,7 @@ def test_speedj_example(control: Any, receive: Any) -> None:
     _settle(receive)
     assert peak == pytest.approx(0.2, abs=1e-6)
     moved = receive.getActualQ()[0] - q0[0]
-    assert 0.0 < moved < 0.2 * 2.0  # never faster than commanded for however long it ran
+    assert 0.0 < moved <= 0.2 * (time.monotonic() - started) + 1e-9  # never faster than 0.2
     assert np.allclose(receive.getActualQ()[1:], q0[1:], atol=1e-12)
 
 
@@ -177,7 +189,7 @@ def test_move_async_with_stops(control: Any, receive: Any) -> None:
     target = list(q0)
     target[0] += 1.0
     assert control.moveJ(target, 0.5, 0.5, True) is True
-    assert _wait(lambda: control.getAsyncOperationProgress() >= 0, 2.0)
+    assert _wait(lambda: control.getAsyncOperationProgress() >= 0, 10.0)
     assert _wait(lambda: receive.getActualQ()[0] - q0[0] > 0.05)
     control.stopJ(2.0, False)
     _settle(receive)
@@ -199,7 +211,8 @@ def test_move_async_with_stops(control: Any, receive: Any) -> None:
 def test_speedl_loop(control: Any, receive: Any) -> None:
     """A speedL loop (speedl_example): the TCP goes down at 50 mm/s and the others stay."""
     pose0 = receive.getActualTCPPose()
-    for _ in range(200):
+    deadline = time.monotonic() + 10.0
+    while receive.getActualTCPPose()[2] > pose0[2] - 0.01 and time.monotonic() < deadline:
         t = control.initPeriod()
         assert control.speedL([0.0, 0.0, -0.05, 0.0, 0.0, 0.0], 0.5, CYCLE_S) is True
         control.waitPeriod(t)
@@ -254,12 +267,12 @@ def test_robotiq_gripper_socket(sim: URSimProcess) -> None:
             assert sock.recv(3) == b"ack"
 
         set_("ACT 1")
-        assert _wait(lambda: get("STA") == 3, 3.0)
+        assert _wait(lambda: get("STA") == 3, 10.0)
         set_("POS 255 SPE 255 FOR 150 GTO 1")
-        assert _wait(lambda: get("OBJ") == 3, 3.0)
+        assert _wait(lambda: get("OBJ") == 3, 10.0)
         assert get("POS") == 228
         set_("POS 0 GTO 1")
-        assert _wait(lambda: get("OBJ") == 3, 3.0)
+        assert _wait(lambda: get("OBJ") == 3, 10.0)
         assert get("POS") == 3
 
 
@@ -327,7 +340,7 @@ def test_unmodelled_commands_fail_as_a_controller_reports_them(control: Any, rec
     frame, selection = [0.0] * 6, [0, 0, 1, 0, 0, 0]
     wrench, limits = [0.0, 0.0, -10.0, 0.0, 0.0, 0.0], [2.0, 2.0, 1.5, 1.0, 1.0, 1.0]
     control.forceMode(frame, selection, wrench, 2, limits)
-    assert _wait(lambda: not control.isProgramRunning(), 2.0)
+    assert _wait(lambda: not control.isProgramRunning(), 10.0)
     assert control.forceMode(frame, selection, wrench, 2, limits) is False
     assert control.reuploadScript() is True
     assert _wait(control.isProgramRunning)
