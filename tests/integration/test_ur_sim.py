@@ -261,10 +261,12 @@ def test_ur_rtde_moves_complete_and_report_done(tmp_path: Path) -> None:
             target = list(home)
             target[0] += 0.05
             target[2] -= 0.03
-            started = time.monotonic()
+            # Judged in controller time (the output timestamps): a loaded host stretches the
+            # wall-clock time of the move, not the controller's.
+            started = receive.getTimestamp()
             assert control.moveL(target, 0.1, 1.0)
-            took = time.monotonic() - started
             assert receive.getActualTCPPose()[:3] == pytest.approx(target[:3], abs=5e-4)
+            took = receive.getTimestamp() - started
             assert 0.4 < took < 1.5  # 58 mm at 0.1 m/s
             q = receive.getActualQ()
             q_target = list(q)
@@ -273,7 +275,7 @@ def test_ur_rtde_moves_complete_and_report_done(tmp_path: Path) -> None:
             assert receive.getActualQ() == pytest.approx(q_target, abs=1e-4)
             assert control.moveL(home, 0.25, 1.2, True)  # asynchronous: returns at once
             assert control.getAsyncOperationProgress() >= 0
-            deadline = time.monotonic() + 3.0
+            deadline = time.monotonic() + 10.0
             while control.getAsyncOperationProgress() >= 0 and time.monotonic() < deadline:
                 time.sleep(0.01)
             assert control.getAsyncOperationProgress() < 0
