@@ -173,6 +173,17 @@ class URSim:
             if r.get("kind") == "event" and (name is None or r.get("event") == name)
         ]
 
+    def daemon_protective_stops(self) -> list[dict[str, Any]]:
+        """The protective stops the daemon delivered (its ``protective_stop()`` program on the
+        script port, or ur_rtde's ``triggerProtectiveStop``), as the simulator's events with
+        their ``t_ns``; not the ones raised inside the controller."""
+        return [
+            e
+            for e in self.events("protective_stop")
+            if "protective_stop()" in str(e.get("reason"))
+            or e.get("reason") == "triggerProtectiveStop"
+        ]
+
     def dashboard(self, command: str, timeout_s: float = 2.0) -> str:
         """Send one dashboard command (port 29999) and return the reply line."""
         return dashboard(self.host, command, timeout_s)

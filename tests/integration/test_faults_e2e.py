@@ -120,8 +120,10 @@ def _check_first_servo_after(sim: URSim, stop_ns: int, resume_ns: int) -> float:
     first = first_after(servos, resume_ns)
     assert first is not None, f"{sim.host}: no servoL after the resume"
     stops = ("servoStop", "triggerProtectiveStop", "stopScript")
-    stop = next((c for c in sim.commands() if c["cmd"] in stops and int(c["t_ns"]) > stop_ns), None)
-    end_ns = int(stop["t_ns"]) if stop is not None else stop_ns
+    stop_times = [int(c["t_ns"]) for c in sim.commands() if c["cmd"] in stops]
+    stop_times += [int(e["t_ns"]) for e in sim.daemon_protective_stops()]
+    later = [t for t in stop_times if t > stop_ns]
+    end_ns = min(later) if later else stop_ns
     before = [c for c in servos if int(c["t_ns"]) < end_ns]
     offset = float(np.linalg.norm(np.subtract(first["pose"][:3], first["tcp"][:3])))
     if before:
@@ -383,7 +385,7 @@ def test_target_pinned_at_the_boundary_for_1_s_triggers_a_protective_stop(tmp_pa
     target's frame was received, and both controllers report a protective stop.
 
     The 20 ms allowance is the watchdog task's 5 ms tick plus scheduling; the lower bound is
-    strict. The controllers must have received triggerProtectiveStop, report
+    strict. The controllers must have received the daemon's protective stop, report
     ``Safetystatus: PROTECTIVE_STOP`` on their dashboards and receive no servoL after it.
     """
     box = {"box_min": [-0.4, 0.29, 0.0], "box_max": [0.4, 0.31, 0.5]}
@@ -413,8 +415,8 @@ def test_target_pinned_at_the_boundary_for_1_s_triggers_a_protective_stop(tmp_pa
     assert "pinned at the workspace boundary" in cause, cause
     pinned_arm: ArmName = "left" if cause.startswith("left") else "right"
     recorded_ns = int(stops[0]["at_ns"])
-    triggers = {arm: sims[arm].commands("triggerProtectiveStop") for arm in ARM_NAMES}
-    assert all(triggers.values()), f"triggerProtectiveStop did not reach both: {triggers}"
+    triggers = {arm: sims[arm].daemon_protective_stops() for arm in ARM_NAMES}
+    assert all(triggers.values()), f"the daemon's protective stop did not reach both: {triggers}"
     trigger_ns = {arm: int(triggers[arm][0]["t_ns"]) for arm in ARM_NAMES}
     # The daemon commands the writers before it logs and records the transition, so a
     # controller can receive the stop before the recorded ``at_ns``: the stop happened no later
@@ -435,9 +437,6 @@ def test_target_pinned_at_the_boundary_for_1_s_triggers_a_protective_stop(tmp_pa
         assert dashboards[arm] == "Safetystatus: PROTECTIVE_STOP", dashboards
         report[f"{arm}_trigger_minus_recorded_ms"] = _ms(trigger_ns[arm] - recorded_ns)
         assert trigger_ns[arm] - pinned_rx > 1.0e9
-        assert any(
-            e.get("reason") == "triggerProtectiveStop" for e in sims[arm].events("protective_stop")
-        )
         late = [c for c in sims[arm].commands("servoL") if int(c["t_ns"]) > trigger_ns[arm]]
         assert not late, f"{arm}: {len(late)} servoL after the protective stop"
     print("clamp:", report)
@@ -499,7 +498,7 @@ def test_controller_protective_stop_is_followed_then_reset_and_resumed(tmp_path:
                     return all(arms[a]["safety_mode"] == 3 for a in ARM_NAMES)
 
                 # As an operator would: reset once both controllers show the stop (the right
-                # one's comes from the daemon's own triggerProtectiveStop, a few ms later).
+                # one's comes from the daemon's own protective stop, a few ms later).
                 await wait_until(both_report_stop, 1.0, "both controllers reporting mode 3")
                 early = await _command(service, "resume")
                 assert not early["ok"] and "reset first" in early["message"], early
@@ -534,7 +533,7 @@ def test_controller_protective_stop_is_followed_then_reset_and_resumed(tmp_path:
         excess = max_step_excess(session.arms[arm].targets, V_MAX)
         assert excess <= 0.0, f"{arm}: a target step exceeds v_max*dt by {excess * 1e3:.3f} mm"
     # The left controller stopped itself; the daemon must stop the other one.
-    assert sims["right"].commands("triggerProtectiveStop"), "right arm not stopped by the daemon"
+    assert sims["right"].daemon_protective_stops(), "right arm not stopped by the daemon"
     causes = [e["cause"] for e in safety_events(session, to="PROTECTIVE_STOP")]
     assert any("left controller reports safety mode 3" in c for c in causes), causes
     print("controller protective stop:", report)
