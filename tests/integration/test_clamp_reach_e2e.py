@@ -121,15 +121,15 @@ def _reach_limit_z(pose: list[float], q: kinematics.Joints) -> float:
 
 
 def _check_controller(arm: ArmName, sim: URSim, report: dict[str, Any]) -> None:
-    """What one controller recorded: no IK failure, no stop but the triggered protective one,
+    """What one controller recorded: no IK failure, no stop but the daemon's protective one,
     every servoL solvable from the one before (the simulator's own rule, replayed), nothing
     after the trigger, and the arm driven to the reach limit."""
     assert sim.events("ik_failure") == [], f"{arm}: {sim.events('ik_failure')[:3]}"
     pstops = sim.events("protective_stop")
-    assert [e.get("reason") for e in pstops] == ["triggerProtectiveStop"], pstops
-    stopped = [e.get("reason") for e in sim.events("program_stopped")]
-    assert stopped == ["protective stop (triggerProtectiveStop)"], stopped
-    trigger_ns = int(sim.commands("triggerProtectiveStop")[0]["t_ns"])
+    assert pstops == sim.daemon_protective_stops() and len(pstops) == 1, pstops
+    stopped = [str(e.get("reason")) for e in sim.events("program_stopped")]
+    assert len(stopped) == 1 and stopped[0].startswith("protective stop"), stopped
+    trigger_ns = int(pstops[0]["t_ns"])
     assert sim.commands("servoStop") == []
     servos = sim.commands("servoL")
     assert servos, f"{arm}: no servoL received"
